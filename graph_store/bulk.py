@@ -1,0 +1,58 @@
+"""Bulk inserts through each backend's fast path: Arrow on DuckDB, COPY on PostgreSQL.
+
+Row-by-row ``executemany`` is ~1000x slower on DuckDB (see docs/BENCHMARKS.md), so every
+multi-row write in the store goes through ``bulk_insert``.
+"""
+from __future__ import annotations
+
+import itertools
+from collections.abc import Mapping, Sequence
+
+import pyarrow as pa
+import sqlalchemy as sa
+
+_names = itertools.count()
+
+
+def bulk_insert(conn: sa.Connection, table: str, columns: Mapping[str, Sequence], extra_sql: Mapping[str, str] | None = None) -> int:
+    """Insert the column-wise ``columns`` into ``table`` within the connection's transaction.
+
+    ``extra_sql`` adds columns computed in SQL from the inserted ones (DuckDB only, e.g. a row hash).
+    Returns the number of rows inserted.
+    """
+    lengths = {len(values) for values in columns.values()}
+    if len(lengths) != 1:
+        raise ValueError(f"columns of unequal length for {table}: {sorted(lengths)}")
+    n_rows = lengths.pop()
+    if n_rows == 0:
+        return 0
+    if conn.dialect.name == "duckdb":
+        _duckdb_insert(conn, table, columns, extra_sql or {})
+    else:
+        if extra_sql:
+            raise ValueError("computed columns are a DuckDB-only feature of bulk_insert")
+        _postgres_copy(conn, table, columns)
+    return n_rows
+
+
+def _duckdb_insert(conn: sa.Connection, table: str, columns: Mapping[str, Sequence], extra_sql: Mapping[str, str]) -> None:
+    raw = conn.connection.driver_connection
+    view = f"_bulk_{table}_{next(_names)}"
+    names = list(columns)
+    raw.register(view, pa.table({name: list(values) if not isinstance(values, pa.Array) else values
+                                 for name, values in columns.items()}))
+    try:
+        target = ", ".join([*names, *extra_sql])
+        source = ", ".join([*names, *extra_sql.values()])
+        raw.execute(f"INSERT INTO {table} ({target}) SELECT {source} FROM {view}")
+    finally:
+        raw.unregister(view)
+
+
+def _postgres_copy(conn: sa.Connection, table: str, columns: Mapping[str, Sequence]) -> None:
+    raw = conn.connection.driver_connection
+    names = list(columns)
+    with raw.cursor() as cursor:
+        with cursor.copy(f"COPY {table} ({', '.join(names)}) FROM STDIN") as copy:
+            for row in zip(*columns.values()):
+                copy.write_row(row)

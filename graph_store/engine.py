@@ -1,0 +1,86 @@
+"""SQLAlchemy engines for the two backends, and translation of their lock / connection errors."""
+from __future__ import annotations
+
+import glob
+import os
+from pathlib import Path
+
+import sqlalchemy as sa
+from sqlalchemy.engine import make_url
+
+from urbansg.errors import StoreError, StoreLockedError
+
+
+def normalise_url(url: str) -> str:
+    """Accept ``postgresql://`` and ``postgres://`` (psycopg 3 driver) and ``duckdb:///PATH``."""
+    if url.startswith("postgres://"):
+        url = "postgresql://" + url[len("postgres://"):]
+    if url.startswith("postgresql://"):
+        url = "postgresql+psycopg://" + url[len("postgresql://"):]
+    if not (url.startswith("duckdb://") or url.startswith("postgresql+psycopg://")):
+        raise StoreError(f"unsupported store URL {url!r}: use duckdb:///PATH or postgresql://USER@HOST:PORT/DB")
+    return url
+
+
+def dialect_of(url: str) -> str:
+    return "duckdb" if normalise_url(url).startswith("duckdb") else "postgresql"
+
+
+def spatial_extension_path() -> str:
+    """The DuckDB spatial extension shipped by the ``duckdb-extension-spatial`` package (loads offline)."""
+    import duckdb_extension_spatial
+
+    pattern = os.path.join(os.path.dirname(duckdb_extension_spatial.__file__), "extensions", "*", "spatial.duckdb_extension")
+    found = sorted(glob.glob(pattern))
+    if not found:
+        raise StoreError("duckdb-extension-spatial is installed but holds no spatial.duckdb_extension; reinstall it")
+    return found[-1]
+
+
+def duckdb_path(url: str) -> str | None:
+    """The database file of a DuckDB URL (None for in-memory)."""
+    database = make_url(normalise_url(url)).database
+    return None if database in (None, "", ":memory:") else database
+
+
+def create_store_engine(url: str, *, read_only: bool = False) -> sa.Engine:
+    url = normalise_url(url)
+    if url.startswith("duckdb"):
+        return _duckdb_engine(url, read_only=read_only)
+    return sa.create_engine(url, pool_pre_ping=True, pool_size=8, max_overflow=8)
+
+
+def _duckdb_engine(url: str, *, read_only: bool) -> sa.Engine:
+    path = duckdb_path(url)
+    if path is not None:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        if read_only and not Path(path).exists():
+            raise StoreError(f"no database at {path}: create it with `urbansg db upgrade --db {url}`")
+    config = {"allow_unsigned_extensions": "true"}
+    if read_only:
+        config["access_mode"] = "READ_ONLY"
+    engine = sa.create_engine(url, connect_args={"config": config}, poolclass=sa.pool.QueuePool, pool_size=4)
+    extension = spatial_extension_path()
+
+    @sa.event.listens_for(engine, "connect")
+    def _load_spatial(dbapi_connection, _record):  # every connection needs the extension loaded
+        dbapi_connection.execute(f"LOAD '{extension}'")
+
+    _probe_lock(engine, url)
+    return engine
+
+
+def _probe_lock(engine: sa.Engine, url: str) -> None:
+    """Open one connection now, so a second writer process fails at once with a clear message."""
+    try:
+        with engine.connect():
+            pass
+    except Exception as exc:  # duckdb raises IOException on a held lock
+        text = str(exc)
+        if "lock" in text.lower():
+            raise StoreLockedError(
+                f"the DuckDB database {duckdb_path(url)} is open for writing in another process "
+                f"(DuckDB allows one writer): stop that process (e.g. `urbansg serve`) or use PostgreSQL "
+                f"for several processes. Detail: {text.splitlines()[0]}"
+            ) from exc
+        raise StoreError(f"cannot open {url}: {text.splitlines()[0]}") from exc

@@ -1,0 +1,165 @@
+"""Plain records crossing the store boundary (no SQL, no protobuf). Poses are 4x4 float64 arrays."""
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Box3:
+    """Oriented box: centre, full side lengths, orientation quaternion (w, x, y, z)."""
+
+    center: tuple[float, float, float]
+    size: tuple[float, float, float]
+    quat_wxyz: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class AgentRecord:
+    agent_id: str
+    description: str
+    registered_at: float
+    created: bool = False
+    last_keyframe_seq: int | None = None
+
+
+@dataclass(frozen=True)
+class KeyframeRecord:
+    agent_id: str
+    seq: int
+    stamp: float
+    T_odom_keyframe: np.ndarray
+    n_points: int
+    scan_xyzi: bytes
+    scan_labels: bytes | None
+    content_hash: str
+    arrival: int | None = None  # assigned by the store
+
+    def points(self) -> np.ndarray:
+        """(N, 4) float32 x, y, z, intensity in the keyframe frame."""
+        return np.frombuffer(self.scan_xyzi, dtype="<f4").reshape(-1, 4)
+
+
+@dataclass(frozen=True)
+class StaticObservationRecord:
+    label: str
+    score: float
+    position: tuple[float, float, float]  # box centre, or the points' centroid without a box
+    box: Box3 | None
+    n_points: int
+    points_xyzi: bytes | None
+    camera_id: str = ""
+
+
+@dataclass(frozen=True)
+class DynamicObservationRecord:
+    track_instance_id: int
+    camera_id: str
+    label: str
+    score: float
+    position: tuple[float, float, float]
+    box: Box3 | None
+    stamp: float
+
+
+@dataclass(frozen=True)
+class ObservationBatchRecord:
+    agent_id: str
+    keyframe_seq: int
+    batch: int
+    static: tuple[StaticObservationRecord, ...]
+    dynamic: tuple[DynamicObservationRecord, ...]
+    content_hash: str
+
+
+class WriteStatus(enum.Enum):
+    STORED = "stored"
+    DUPLICATE = "duplicate"  # identical content already stored; nothing written
+    CONFLICT = "conflict"  # different content under a stored key
+    UNKNOWN_AGENT = "unknown_agent"
+    MISSING_KEYFRAME = "missing_keyframe"
+
+
+@dataclass(frozen=True)
+class WriteOutcome:
+    status: WriteStatus
+    message: str = ""
+
+
+@dataclass(frozen=True)
+class AgentTransformRecord:
+    agent_id: str
+    map_id: str
+    T_world_odom: np.ndarray
+
+
+@dataclass(frozen=True)
+class KeyframePoseRecord:
+    agent_id: str
+    seq: int
+    T_world_keyframe: np.ndarray
+
+
+@dataclass(frozen=True)
+class PoseRevisionRecord:
+    revision: int
+    created_at: float
+    cause: str
+    agents: tuple[AgentTransformRecord, ...]
+    keyframes: tuple[KeyframePoseRecord, ...]
+    diagnostics: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class NodeVersion:
+    node_id: int
+    layer: str
+    kind: str
+    version: int
+    valid_from: int
+    valid_to: int | None
+    label: str
+    position: tuple[float, float, float]
+    box: Box3 | None
+    attributes: dict
+
+
+@dataclass(frozen=True)
+class EdgeVersion:
+    edge_id: int
+    source: int
+    target: int
+    kind: str
+    valid_from: int
+    valid_to: int | None
+    attributes: dict
+
+
+@dataclass(frozen=True)
+class GraphEvent:
+    event_id: int
+    revision: int
+    kind: str
+    cause_kind: str
+    cause_ref: str
+    created_at: float
+    nodes: tuple[tuple[int, str], ...]  # (node_id, role)
+    details: dict
+
+
+@dataclass(frozen=True)
+class GraphRevisionInfo:
+    revision: int
+    created_at: float
+    cause_kind: str
+    cause_ref: str
+    pose_revision: int | None
+
+
+@dataclass(frozen=True)
+class NodeHistory:
+    node_id: int
+    versions: tuple[NodeVersion, ...]
+    events: tuple[GraphEvent, ...]

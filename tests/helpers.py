@@ -1,0 +1,31 @@
+"""Builders of test data shared by several test modules."""
+from __future__ import annotations
+
+import hashlib
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from graph_store.records import Box3, DynamicObservationRecord, KeyframeRecord, ObservationBatchRecord, StaticObservationRecord
+
+
+def random_pose(rng: np.random.Generator, scale: float = 50.0) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = Rotation.random(random_state=rng.integers(1 << 31)).as_matrix()
+    T[:3, 3] = rng.uniform(-scale, scale, 3)
+    return T
+
+
+def keyframe_record(agent_id: str, seq: int, rng: np.random.Generator, n_points: int = 100) -> KeyframeRecord:
+    points = rng.normal(0, 10, (n_points, 4)).astype("<f4")
+    scan = points.tobytes()
+    digest = hashlib.sha256(f"{agent_id}/{seq}".encode() + scan).hexdigest()
+    return KeyframeRecord(agent_id, seq, 1.7e9 + seq, random_pose(rng), n_points, scan, None, digest)
+
+
+def observation_batch(agent_id: str, keyframe_seq: int, batch: int = 0) -> ObservationBatchRecord:
+    box = Box3((1.0, 2.0, 0.5), (0.4, 0.4, 3.0))
+    static = (StaticObservationRecord("traffic light", 0.8, box.center, box, 0, None, "cam0"),)
+    dynamic = (DynamicObservationRecord(7, "cam0", "car", 0.9, (10.0, 0.0, 0.0), None, 1.7e9),)
+    digest = hashlib.sha256(f"{agent_id}/{keyframe_seq}/{batch}".encode()).hexdigest()
+    return ObservationBatchRecord(agent_id, keyframe_seq, batch, static, dynamic, digest)

@@ -1,0 +1,117 @@
+"""The ``urbansg`` command line: a thin layer over library functions."""
+from __future__ import annotations
+
+import sys
+from typing import Optional
+
+import typer
+
+from urbansg.config import dump_settings, load_settings
+
+app = typer.Typer(no_args_is_help=True, add_completion=False, help="urbansg: collaborative urban scene graphs")
+db_app = typer.Typer(no_args_is_help=True, help="database schema management")
+app.add_typer(db_app, name="db")
+
+
+def _fail(message: str, code: int = 2) -> None:
+    typer.secho(f"error: {message}", fg=typer.colors.RED, err=True)
+    raise typer.Exit(code)
+
+
+@app.command("config")
+def config_cmd() -> None:
+    """Print the effective configuration (environment URBANSG_* applied)."""
+    typer.echo(dump_settings(load_settings()))
+
+
+@db_app.command("upgrade")
+def db_upgrade(db: Optional[str] = typer.Option(None, help="store URL (default: URBANSG_DB)")) -> None:
+    """Create or upgrade the schema to the migration head."""
+    from graph_store.migrate import upgrade_to_head
+
+    url = load_settings(db=db).db
+    rev = upgrade_to_head(url)
+    typer.echo(f"{url}: at revision {rev}")
+
+
+@db_app.command("current")
+def db_current(db: Optional[str] = typer.Option(None, help="store URL (default: URBANSG_DB)")) -> None:
+    """Show the schema revision of a database and the head this code expects."""
+    from graph_store.migrate import current_revision, head_revision
+
+    url = load_settings(db=db).db
+    typer.echo(f"current: {current_revision(url)}  head: {head_revision()}")
+
+
+@app.command("serve")
+def serve_cmd(
+    db: Optional[str] = typer.Option(None, help="store URL (default: URBANSG_DB)"),
+    listen: Optional[str] = typer.Option(None, help="HOST:PORT to bind (default: URBANSG_LISTEN)"),
+    tokens_file: Optional[str] = typer.Option(None, help="bearer-token file (JSON)"),
+    insecure: bool = typer.Option(False, help="development only: no authentication (loopback only)"),
+    upgrade: bool = typer.Option(False, help="upgrade the schema to head before serving"),
+) -> None:
+    """Run the gRPC ingest server until SIGTERM/SIGINT (in-flight calls are drained)."""
+    from ingest.server import run_server
+
+    settings = load_settings(db=db, listen=listen, tokens_file=tokens_file, insecure=insecure or None)
+    try:
+        run_server(settings, upgrade=upgrade)
+    except Exception as exc:  # noqa: BLE001 - the CLI turns known errors into one clear line
+        from urbansg.errors import UrbansgError
+
+        if isinstance(exc, UrbansgError):
+            _fail(str(exc))
+        raise
+
+
+@app.command("query")
+def query_cmd(
+    sql: str = typer.Argument(..., help="a read-only SQL statement"),
+    db: Optional[str] = typer.Option(None, help="store URL (default: URBANSG_DB)"),
+    fmt: str = typer.Option("table", "--format", help="table | csv | json"),
+    max_rows: Optional[int] = typer.Option(None, help="row limit (default: URBANSG_QUERY__MAX_ROWS)"),
+) -> None:
+    """Run read-only SQL against the store (read-only transaction, statement timeout)."""
+    from graph_store.readonly import format_result, run_readonly_query
+    from urbansg.errors import UrbansgError
+
+    settings = load_settings(db=db)
+    try:
+        result = run_readonly_query(
+            settings.db,
+            sql,
+            max_rows=max_rows or settings.query.max_rows,
+            timeout_s=settings.query.statement_timeout_s,
+        )
+    except UrbansgError as exc:
+        _fail(str(exc))
+    sys.stdout.write(format_result(result, fmt))
+
+
+@app.command("demo")
+def demo_cmd(
+    agents: int = typer.Option(3, help="number of agent processes"),
+    keyframes: int = typer.Option(40, help="keyframes each agent streams"),
+    out: str = typer.Option("demo-out", help="output folder (holds urbansg.duckdb)"),
+) -> None:
+    """The main job: server on embedded DuckDB, agents streaming over real gRPC, then a summary."""
+    from urbansg.demo import run_demo
+
+    run_demo(n_agents=agents, keyframes_per_agent=keyframes, out_dir=out)
+
+
+def _register_optional_commands() -> None:
+    """Commands whose packages may add them (simulator, agent pipeline)."""
+    import importlib
+    import importlib.util
+
+    for module in ("sim.cli",):
+        if importlib.util.find_spec(module.split(".")[0]) and importlib.util.find_spec(module):
+            importlib.import_module(module).register(app)
+
+
+_register_optional_commands()
+
+if __name__ == "__main__":
+    app()

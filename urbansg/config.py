@@ -1,0 +1,62 @@
+"""One configuration model for every component, read from ``URBANSG_*`` environment variables.
+
+Nested sections use ``__`` in the variable name, e.g. ``URBANSG_INGEST__MAX_POINTS=200000``.
+``urbansg config`` prints the effective configuration.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from pydantic import BaseModel, Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class IngestSettings(BaseModel):
+    """Limits and behaviour of the gRPC ingest tier (documented in proto/urbansg/v1/ingest.proto)."""
+
+    max_points: int = Field(500_000, description="most points in one keyframe scan")
+    max_message_bytes: int = Field(16 * 1024 * 1024, description="largest gRPC message accepted")
+    max_observations: int = Field(1_000, description="most observations in one batch")
+    max_object_points: int = Field(50_000, description="most points of one static-object observation")
+    max_label_chars: int = Field(200, description="longest free-text label")
+    max_future_s: float = Field(300.0, description="keyframe stamps further ahead of the server clock are OUT_OF_RANGE")
+    max_past_s: float = Field(10 * 365 * 86400.0, description="keyframe stamps older than this are OUT_OF_RANGE")
+    rotation_tolerance: float = Field(1e-4, description="max |R^T R - I| and |det R - 1| for a proper rotation")
+    server_deadline_s: float = Field(10.0, description="deadline applied to a call that brings none")
+    max_concurrent_rpcs: int = Field(64, description="further calls get RESOURCE_EXHAUSTED at once")
+    write_queue_size: int = Field(512, description="messages waiting for the writer; beyond it RESOURCE_EXHAUSTED")
+    write_batch_max: int = Field(64, description="messages committed together in one transaction")
+    queue_wait_s: float = Field(0.5, description="how long a full write queue may block a caller before RESOURCE_EXHAUSTED")
+
+
+class QuerySettings(BaseModel):
+    statement_timeout_s: float = Field(30.0, description="read-only SQL statement timeout")
+    max_rows: int = Field(10_000, description="most rows returned by a read-only SQL query")
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="URBANSG_", env_nested_delimiter="__", extra="ignore")
+
+    db: str = Field("duckdb:///urbansg.duckdb", description="store URL: duckdb:///PATH or postgresql://...")
+    listen: str = Field("127.0.0.1:50051", description="HOST:PORT the gRPC server binds")
+    tokens: str | None = Field(None, description="bearer tokens as 'agent_id=token,...' ('*reader=token' for read scope)")
+    tokens_file: Path | None = Field(None, description="JSON file {token: {agent_id, scopes}} or {agent_id: token}")
+    insecure: bool = Field(False, description="development only: no authentication; refused on non-loopback addresses")
+    data: Path | None = Field(None, description="folder of the shared real data (KITTI, OSM) for tests and demos")
+    ingest: IngestSettings = IngestSettings()
+    query: QuerySettings = QuerySettings()
+
+
+def load_settings(**overrides) -> Settings:
+    """Settings from the environment, with explicit overrides (e.g. CLI options) on top."""
+    clean = {k: v for k, v in overrides.items() if v is not None}
+    return Settings(**clean)
+
+
+def dump_settings(settings: Settings) -> str:
+    """The effective configuration as JSON, secrets masked."""
+    data = json.loads(settings.model_dump_json())
+    if data.get("tokens"):
+        data["tokens"] = "***"
+    return json.dumps(data, indent=2, sort_keys=True)
