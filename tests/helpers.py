@@ -6,6 +6,7 @@ import hashlib
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from urbansg.config import IngestSettings, Settings
 from graph_store.records import Box3, DynamicObservationRecord, KeyframeRecord, ObservationBatchRecord, StaticObservationRecord
 
 
@@ -29,3 +30,12 @@ def observation_batch(agent_id: str, keyframe_seq: int, batch: int = 0) -> Obser
     dynamic = (DynamicObservationRecord(7, "cam0", "car", 0.9, (10.0, 0.0, 0.0), None, 1.7e9),)
     digest = hashlib.sha256(f"{agent_id}/{keyframe_seq}/{batch}".encode()).hexdigest()
     return ObservationBatchRecord(agent_id, keyframe_seq, batch, static, dynamic, digest)
+
+
+TOKENS = {"a1": "tok-a1", "a2": "tok-a2", "a3": "tok-a3"}
+READER_TOKEN = "tok-reader"
+
+
+def make_settings(db_url: str, **ingest) -> Settings:
+    inline = ",".join(f"{agent}={token}" for agent, token in TOKENS.items()) + f",*analyst={READER_TOKEN}"
+    return Settings(db=db_url, listen="127.0.0.1:0", tokens=inline, ingest=IngestSettings(**ingest))

@@ -8,14 +8,10 @@ import typer
 
 from urbansg.config import dump_settings, load_settings
 
-app = typer.Typer(no_args_is_help=True, add_completion=False, help="urbansg: collaborative urban scene graphs")
+app = typer.Typer(no_args_is_help=True, add_completion=False, pretty_exceptions_show_locals=False, help="urbansg: collaborative urban scene graphs")
 db_app = typer.Typer(no_args_is_help=True, help="database schema management")
 app.add_typer(db_app, name="db")
 
-
-def _fail(message: str, code: int = 2) -> None:
-    typer.secho(f"error: {message}", fg=typer.colors.RED, err=True)
-    raise typer.Exit(code)
 
 
 @app.command("config")
@@ -55,14 +51,7 @@ def serve_cmd(
     from ingest.server import run_server
 
     settings = load_settings(db=db, listen=listen, tokens_file=tokens_file, insecure=insecure or None)
-    try:
-        run_server(settings, upgrade=upgrade)
-    except Exception as exc:  # noqa: BLE001 - the CLI turns known errors into one clear line
-        from urbansg.errors import UrbansgError
-
-        if isinstance(exc, UrbansgError):
-            _fail(str(exc))
-        raise
+    run_server(settings, upgrade=upgrade)
 
 
 @app.command("query")
@@ -74,18 +63,10 @@ def query_cmd(
 ) -> None:
     """Run read-only SQL against the store (read-only transaction, statement timeout)."""
     from graph_store.readonly import format_result, run_readonly_query
-    from urbansg.errors import UrbansgError
 
     settings = load_settings(db=db)
-    try:
-        result = run_readonly_query(
-            settings.db,
-            sql,
-            max_rows=max_rows or settings.query.max_rows,
-            timeout_s=settings.query.statement_timeout_s,
-        )
-    except UrbansgError as exc:
-        _fail(str(exc))
+    result = run_readonly_query(settings.db, sql, max_rows=max_rows or settings.query.max_rows,
+                                timeout_s=settings.query.statement_timeout_s)
     sys.stdout.write(format_result(result, fmt))
 
 
@@ -113,5 +94,16 @@ def _register_optional_commands() -> None:
 
 _register_optional_commands()
 
+def main() -> None:
+    """Entry point: known errors become one clear line and exit code 2, not a traceback."""
+    from urbansg.errors import UrbansgError
+
+    try:
+        app()
+    except UrbansgError as exc:
+        typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
+        sys.exit(2)
+
+
 if __name__ == "__main__":
-    app()
+    main()

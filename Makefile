@@ -1,0 +1,42 @@
+# The two commands of the README: `make demo` and `make test`. Everything they need is set up here.
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed
+PROTOS := $(wildcard proto/urbansg/v1/*.proto)
+STUBS  := urbansg/v1/ingest_pb2.py
+DATA   ?= $(abspath ../shared/data)
+
+.PHONY: setup system system-postgres proto demo test bench clean
+
+setup: system $(STAMP) $(STUBS)
+
+system:
+	@bash scripts/setup-system.sh
+
+system-postgres:
+	@bash scripts/setup-system.sh --postgres
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet -e '.[test]'
+	@touch $(STAMP)
+
+$(STUBS): $(PROTOS) $(STAMP)
+	$(BIN)/python -m urbansg.protogen
+
+proto: $(STAMP)
+	$(BIN)/python -m urbansg.protogen
+
+demo: setup
+	$(BIN)/urbansg demo
+
+test: setup system-postgres
+	URBANSG_DATA=$${URBANSG_DATA:-$(DATA)} $(BIN)/python -m pytest
+
+bench: setup system-postgres
+	$(BIN)/python -m bench
+
+clean:
+	rm -rf $(VENV) urbansg/v1 demo-out .pytest_cache

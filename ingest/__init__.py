@@ -1,0 +1,1 @@
+"""The gRPC ingest tier: validation, authentication, durable writes, and the agent client."""

@@ -1,0 +1,246 @@
+"""The client library agents use: register, then stream with a bounded send queue and acks.
+
+Every message stays "unacknowledged" until the server acks it. When the stream breaks, the
+client reconnects with backoff and resends every unacknowledged message in order; that is safe
+because ingest is idempotent on (agent, seq) and (agent, keyframe_seq, batch).
+"""
+from __future__ import annotations
+
+import itertools
+import logging
+import queue
+import threading
+import time
+from collections import OrderedDict
+from dataclasses import dataclass, field
+
+import grpc
+import numpy as np
+
+from ingest.wire import point_cloud_message, transform_message
+from urbansg.v1 import common_pb2, ingest_pb2, ingest_pb2_grpc
+
+log = logging.getLogger(__name__)
+
+# Codes after which resending the same message cannot succeed.
+FINAL_CODES = {grpc.StatusCode.INVALID_ARGUMENT, grpc.StatusCode.ALREADY_EXISTS, grpc.StatusCode.PERMISSION_DENIED,
+               grpc.StatusCode.FAILED_PRECONDITION, grpc.StatusCode.OUT_OF_RANGE, grpc.StatusCode.UNAUTHENTICATED}
+CODE_BY_NUMBER = {code.value[0]: code for code in grpc.StatusCode}
+
+
+@dataclass(frozen=True)
+class Rejection:
+    request_id: int
+    code: grpc.StatusCode
+    message: str
+    field: str
+
+
+@dataclass
+class ClientStats:
+    sent: int = 0
+    acked: int = 0
+    duplicates: int = 0
+    resent: int = 0
+    reconnects: int = 0
+    rejected: list[Rejection] = field(default_factory=list)
+    ack_latencies_s: list[float] = field(default_factory=list)
+
+
+def channel_for(address: str, token: str | None) -> grpc.Channel:
+    options = [("grpc.max_send_message_length", 64 << 20), ("grpc.max_receive_message_length", 64 << 20)]
+    channel = grpc.insecure_channel(address, options=options)
+    if token:
+        return grpc.intercept_channel(channel, _BearerToken(token))
+    return channel
+
+
+class _BearerToken(grpc.UnaryUnaryClientInterceptor, grpc.StreamStreamClientInterceptor,
+                   grpc.UnaryStreamClientInterceptor, grpc.StreamUnaryClientInterceptor):
+    def __init__(self, token: str):
+        self._metadata = (("authorization", f"Bearer {token}"),)
+
+    def _details(self, details):
+        return details._replace(metadata=tuple(details.metadata or ()) + self._metadata)
+
+    def intercept_unary_unary(self, continuation, details, request):
+        return continuation(self._details(details), request)
+
+    def intercept_unary_stream(self, continuation, details, request):
+        return continuation(self._details(details), request)
+
+    def intercept_stream_unary(self, continuation, details, request_iterator):
+        return continuation(self._details(details), request_iterator)
+
+    def intercept_stream_stream(self, continuation, details, request_iterator):
+        return continuation(self._details(details), request_iterator)
+
+
+def keyframe_request(agent_id: str, seq: int, stamp: float, T_odom_keyframe: np.ndarray, points: np.ndarray,
+                     labels: np.ndarray | None = None) -> ingest_pb2.IngestRequest:
+    return ingest_pb2.IngestRequest(keyframe=ingest_pb2.Keyframe(
+        agent_id=agent_id, seq=seq, stamp=stamp, T_odom_keyframe=transform_message(T_odom_keyframe),
+        scan=point_cloud_message(points, labels)))
+
+
+class AgentClient:
+    """One agent's connection. Use ``with AgentClient(...) as client:``; ``flush()`` waits for all acks."""
+
+    def __init__(self, address: str, agent_id: str, token: str | None = None, *, send_queue_size: int = 256,
+                 max_in_flight: int = 128, reconnect_backoff_s: float = 0.2, max_backoff_s: float = 5.0):
+        self.address = address
+        self.agent_id = agent_id
+        self.token = token
+        self.stats = ClientStats()
+        self._send_queue: queue.Queue = queue.Queue(maxsize=send_queue_size)
+        self._in_flight = threading.BoundedSemaphore(max_in_flight)
+        self._unacked: OrderedDict[int, tuple[ingest_pb2.IngestRequest, float]] = OrderedDict()
+        self._lock = threading.Condition()
+        self._ids = itertools.count(1)
+        self._closing = threading.Event()
+        self._backoff = (reconnect_backoff_s, max_backoff_s)
+        self._channel = channel_for(address, token)
+        self._stub = ingest_pb2_grpc.IngestServiceStub(self._channel)
+        self._thread: threading.Thread | None = None
+
+    # -- public API --------------------------------------------------------------------------
+    def register(self, description: str = "", timeout: float = 10.0) -> ingest_pb2.RegisterAgentResponse:
+        return self._stub.RegisterAgent(ingest_pb2.RegisterAgentRequest(agent_id=self.agent_id, description=description),
+                                        timeout=timeout, wait_for_ready=True)
+
+    def send_keyframe(self, seq: int, stamp: float, T_odom_keyframe: np.ndarray, points: np.ndarray,
+                      labels: np.ndarray | None = None, timeout: float | None = None) -> int:
+        """Queue a keyframe; blocks while the send queue is full (backpressure). Returns its request id."""
+        return self.send(keyframe_request(self.agent_id, seq, stamp, T_odom_keyframe, points, labels), timeout)
+
+    def send_observations(self, keyframe_seq: int, batch: int, static=(), dynamic=(), timeout: float | None = None) -> int:
+        request = ingest_pb2.IngestRequest(observations=ingest_pb2.ObservationBatch(
+            agent_id=self.agent_id, keyframe_seq=keyframe_seq, batch=batch,
+            static_objects=list(static), dynamic_objects=list(dynamic)))
+        return self.send(request, timeout)
+
+    def send(self, request: ingest_pb2.IngestRequest, timeout: float | None = None) -> int:
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._run, name=f"agent-{self.agent_id}-stream", daemon=True)
+            self._thread.start()
+        request.request_id = next(self._ids)
+        self._send_queue.put(request, timeout=timeout)
+        return request.request_id
+
+    def submit_unary(self, request: ingest_pb2.IngestRequest, timeout: float = 10.0) -> ingest_pb2.IngestAck:
+        """The unary fallback; raises grpc.RpcError on refusal."""
+        request.request_id = request.request_id or next(self._ids)
+        return self._stub.Submit(request, timeout=timeout)
+
+    def pending(self) -> int:
+        with self._lock:
+            return len(self._unacked) + self._send_queue.qsize()
+
+    def flush(self, timeout: float = 60.0) -> bool:
+        """Wait until every queued message is acknowledged (or finally rejected)."""
+        deadline = time.monotonic() + timeout
+        with self._lock:
+            while self._unacked or not self._send_queue.empty():
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    return False
+                self._lock.wait(min(remaining, 0.1))
+        return True
+
+    def close(self, timeout: float = 30.0) -> None:
+        self.flush(timeout)
+        self._closing.set()
+        if self._thread is not None:
+            self._thread.join(5.0)
+        self._channel.close()
+
+    def __enter__(self) -> "AgentClient":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # -- the stream --------------------------------------------------------------------------
+    def _requests(self, stream_done: threading.Event):
+        """Resend what is unacknowledged, then new messages, until closing or the stream ends."""
+        with self._lock:
+            resend = [request for request, _ in self._unacked.values()]
+        for request in resend:
+            self.stats.resent += 1
+            yield request
+        while not self._closing.is_set() and not stream_done.is_set():
+            if not self._in_flight.acquire(timeout=0.05):
+                continue
+            try:
+                request = self._send_queue.get(timeout=0.05)
+            except queue.Empty:
+                self._in_flight.release()
+                continue
+            with self._lock:
+                self._unacked[request.request_id] = (request, time.monotonic())
+            self.stats.sent += 1
+            yield request
+
+    def _run(self) -> None:
+        backoff = self._backoff[0]
+        while not self._closing.is_set():
+            stream_done = threading.Event()
+            try:
+                for ack in self._stub.Stream(self._requests(stream_done), wait_for_ready=True):
+                    self._on_ack(ack)
+                    backoff = self._backoff[0]
+                stream_done.set()
+            except grpc.RpcError as error:
+                stream_done.set()
+                if error.code() in (grpc.StatusCode.UNAUTHENTICATED, grpc.StatusCode.PERMISSION_DENIED):
+                    self._fail_all(error)
+                    return
+                log.info("agent %s: stream broke (%s); reconnecting in %.1f s", self.agent_id, error.code(), backoff)
+            if self._closing.is_set():
+                break
+            self.stats.reconnects += 1
+            self._closing.wait(backoff)
+            backoff = min(backoff * 2, self._backoff[1])
+
+    def _on_ack(self, ack: ingest_pb2.IngestAck) -> None:
+        code = CODE_BY_NUMBER.get(ack.code, grpc.StatusCode.UNKNOWN)
+        with self._lock:
+            entry = self._unacked.get(ack.request_id)
+            if entry is None:
+                return
+            retry = code not in FINAL_CODES and code is not grpc.StatusCode.OK and not ack.field
+            if retry:  # overload or deadline: it stays unacknowledged and goes out again after a pause
+                request, _ = self._unacked.pop(ack.request_id)
+                self._requeue(request)
+            else:
+                del self._unacked[ack.request_id]
+                if code is grpc.StatusCode.OK:
+                    self.stats.acked += 1
+                    self.stats.duplicates += ack.duplicate
+                    self.stats.ack_latencies_s.append(time.monotonic() - entry[1])
+                else:
+                    self.stats.rejected.append(Rejection(ack.request_id, code, ack.message, ack.field))
+                    log.warning("agent %s: request %d rejected: %s %s", self.agent_id, ack.request_id, code, ack.message)
+            self._lock.notify_all()
+        self._in_flight.release()
+
+    def _requeue(self, request) -> None:
+        threading.Timer(0.1, lambda: self._send_queue.put(request)).start()
+
+    def _fail_all(self, error: grpc.RpcError) -> None:
+        with self._lock:
+            for request_id in list(self._unacked):
+                self.stats.rejected.append(Rejection(request_id, error.code(), error.details() or "", ""))
+                self._in_flight.release()
+            self._unacked.clear()
+            while not self._send_queue.empty():
+                request = self._send_queue.get_nowait()
+                self.stats.rejected.append(Rejection(request.request_id, error.code(), error.details() or "", ""))
+            self._lock.notify_all()
+        log.error("agent %s: %s: %s", self.agent_id, error.code(), error.details())
+
+
+def static_observation(label: str, score: float, center, size, camera_id: str = "") -> ingest_pb2.StaticObservation:
+    return ingest_pb2.StaticObservation(label=label, score=score, camera_id=camera_id, box=common_pb2.Box3D(
+        center=common_pb2.Vector3(x=center[0], y=center[1], z=center[2]),
+        size=common_pb2.Vector3(x=size[0], y=size[1], z=size[2])))

@@ -1,0 +1,100 @@
+"""Assembling and running the gRPC server: ingest + transforms services, health, reflection."""
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+from concurrent import futures
+
+import grpc
+from grpc_health.v1 import health, health_pb2, health_pb2_grpc
+from grpc_reflection.v1alpha import reflection
+
+from graph_store import open_store
+from graph_store.migrate import upgrade_to_head
+from graph_store.store import Store
+from ingest.auth import AuthInterceptor, Authenticator, TokenRegistry, require_safe_binding
+from ingest.servicers import IngestCore, IngestServicer, TransformsServicer
+from ingest.writer import IngestWriter
+from urbansg.config import Settings
+from urbansg.errors import UrbansgError
+from urbansg.v1 import ingest_pb2, ingest_pb2_grpc, transforms_pb2, transforms_pb2_grpc
+
+log = logging.getLogger(__name__)
+SERVICE_NAMES = (
+    ingest_pb2.DESCRIPTOR.services_by_name["IngestService"].full_name,
+    transforms_pb2.DESCRIPTOR.services_by_name["TransformsService"].full_name,
+)
+
+
+def authenticator_for(settings: Settings) -> Authenticator:
+    require_safe_binding(settings.listen, settings.insecure)
+    if settings.insecure:
+        log.warning("INSECURE development mode: no authentication on %s", settings.listen)
+        return Authenticator(None)
+    registry = TokenRegistry.from_settings(settings)
+    if not len(registry):
+        raise UrbansgError("no bearer tokens configured: set URBANSG_TOKENS='agent1=TOKEN,...' or --tokens-file FILE "
+                           "(or --insecure for loopback-only development)")
+    return Authenticator(registry)
+
+
+class IngestServer:
+    """The running server. ``port`` is the bound port (useful with listen port 0)."""
+
+    def __init__(self, settings: Settings, store: Store):
+        limits = settings.ingest
+        self.settings = settings
+        self.store = store
+        self.stopping = threading.Event()
+        self.authenticator = authenticator_for(settings)
+        self.writer = IngestWriter(store, limits.write_queue_size, limits.write_batch_max, limits.queue_wait_s)
+        self.health = health.HealthServicer()
+        self.server = grpc.server(
+            futures.ThreadPoolExecutor(max_workers=limits.max_concurrent_rpcs + 4, thread_name_prefix="grpc"),
+            interceptors=[AuthInterceptor(self.authenticator)],
+            maximum_concurrent_rpcs=limits.max_concurrent_rpcs,
+            options=[("grpc.max_receive_message_length", limits.max_message_bytes),
+                     ("grpc.max_send_message_length", limits.max_message_bytes),
+                     ("grpc.so_reuseport", 0)])
+        core = IngestCore(self.writer, limits)
+        ingest_pb2_grpc.add_IngestServiceServicer_to_server(
+            IngestServicer(store, core, self.authenticator), self.server)
+        transforms_pb2_grpc.add_TransformsServiceServicer_to_server(
+            TransformsServicer(store, self.authenticator, self.stopping), self.server)
+        health_pb2_grpc.add_HealthServicer_to_server(self.health, self.server)
+        reflection.enable_server_reflection((*SERVICE_NAMES, health.SERVICE_NAME, reflection.SERVICE_NAME), self.server)
+        self.port = self.server.add_insecure_port(settings.listen)
+        if self.port == 0:
+            raise UrbansgError(f"cannot listen on {settings.listen} (address in use or invalid)")
+
+    def start(self) -> "IngestServer":
+        self.writer.start()
+        self.server.start()
+        for name in ("", *SERVICE_NAMES):
+            self.health.set(name, health_pb2.HealthCheckResponse.SERVING)
+        log.info("urbansg serving on port %d (%s)", self.port, self.store.url)
+        return self
+
+    def stop(self, grace_s: float = 10.0) -> None:
+        """Refuse new calls, let in-flight ones finish (up to grace_s), commit the queue, close the store."""
+        self.health.enter_graceful_shutdown()
+        self.stopping.set()
+        self.server.stop(grace_s).wait()
+        self.writer.stop()
+        self.store.close()
+
+
+def run_server(settings: Settings, *, upgrade: bool = False) -> None:
+    """Serve until SIGTERM or SIGINT, then drain."""
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    if upgrade:
+        upgrade_to_head(settings.db)
+    server = IngestServer(settings, open_store(settings.db)).start()
+    print(f"urbansg serving {settings.db} on {settings.listen.rsplit(':', 1)[0]}:{server.port}", flush=True)
+    done = threading.Event()
+    for signum in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(signum, lambda *_: done.set())
+    done.wait()
+    log.info("shutting down: draining in-flight calls")
+    server.stop()

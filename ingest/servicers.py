@@ -1,0 +1,198 @@
+"""Thin gRPC servicers: validate, authorise, delegate to the writer/store, map outcomes to codes."""
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from concurrent.futures import Future, TimeoutError as FutureTimeout
+from dataclasses import dataclass
+
+import grpc
+
+from graph_store.records import WriteStatus
+from graph_store.store import Store
+from ingest import validate
+from ingest.auth import Authenticator, Principal
+from ingest.wire import limits_message, pose_revision_message
+from ingest.writer import IngestWriter, Overloaded
+from urbansg.config import IngestSettings
+from urbansg.errors import ValidationError
+from urbansg.v1 import ingest_pb2, ingest_pb2_grpc, transforms_pb2, transforms_pb2_grpc
+
+log = logging.getLogger(__name__)
+
+WRITE_CODES = {
+    WriteStatus.STORED: grpc.StatusCode.OK,
+    WriteStatus.DUPLICATE: grpc.StatusCode.OK,
+    WriteStatus.CONFLICT: grpc.StatusCode.ALREADY_EXISTS,
+    WriteStatus.UNKNOWN_AGENT: grpc.StatusCode.FAILED_PRECONDITION,
+    WriteStatus.MISSING_KEYFRAME: grpc.StatusCode.FAILED_PRECONDITION,
+}
+FIELD_METADATA_KEY = "urbansg-field"
+
+
+@dataclass(frozen=True)
+class Answer:
+    code: grpc.StatusCode
+    message: str = ""
+    field: str = ""
+    duplicate: bool = False
+
+    def ack(self, request_id: int) -> ingest_pb2.IngestAck:
+        return ingest_pb2.IngestAck(request_id=request_id, code=self.code.value[0], message=self.message,
+                                    field=self.field, duplicate=self.duplicate)
+
+
+def answer_for_invalid(error: ValidationError) -> Answer:
+    code = grpc.StatusCode.INVALID_ARGUMENT
+    if error.too_large:
+        code = grpc.StatusCode.RESOURCE_EXHAUSTED
+    elif error.out_of_range:
+        code = grpc.StatusCode.OUT_OF_RANGE
+    return Answer(code, str(error), error.field)
+
+
+class IngestCore:
+    """Turns one IngestRequest into a queued write (or an immediate refusal), then into an Answer."""
+
+    def __init__(self, writer: IngestWriter, limits: IngestSettings):
+        self.writer = writer
+        self.limits = limits
+
+    def start(self, request: ingest_pb2.IngestRequest, principal: Principal) -> Answer | Future:
+        try:
+            record = self._record(request)
+        except ValidationError as error:
+            return answer_for_invalid(error)
+        if not principal.may_write_as(record.agent_id):
+            return Answer(grpc.StatusCode.PERMISSION_DENIED,
+                          f"this token may not write as agent {record.agent_id!r}", _agent_field(request))
+        try:
+            return self.writer.submit(record)
+        except Overloaded as exc:
+            return Answer(grpc.StatusCode.RESOURCE_EXHAUSTED, f"{exc}; resend after a pause (ingest is idempotent)")
+
+    def _record(self, request):
+        which = request.WhichOneof("payload")
+        if which == "keyframe":
+            return validate.keyframe_record(request.keyframe, self.limits, time.time())
+        if which == "observations":
+            return validate.observation_batch_record(request.observations, self.limits)
+        raise ValidationError("payload", "required: set keyframe or observations")
+
+    def finish(self, started: Answer | Future, timeout: float) -> Answer:
+        if isinstance(started, Answer):
+            return started
+        try:
+            outcome = started.result(timeout=max(timeout, 0.0))
+        except FutureTimeout:
+            return Answer(grpc.StatusCode.DEADLINE_EXCEEDED,
+                          f"not confirmed within {timeout:.1f} s; resend it (ingest is idempotent)")
+        except Exception as exc:  # noqa: BLE001 - the store failed; the client may retry
+            log.error("write failed: %s", exc)
+            return Answer(grpc.StatusCode.UNAVAILABLE, f"the store could not commit ({type(exc).__name__}); resend later")
+        return Answer(WRITE_CODES[outcome.status], outcome.message, duplicate=outcome.status is WriteStatus.DUPLICATE)
+
+
+def _agent_field(request) -> str:
+    return f"{request.WhichOneof('payload')}.agent_id"
+
+
+def _deadline(context: grpc.ServicerContext, default_s: float) -> float:
+    remaining = context.time_remaining()
+    return default_s if remaining is None else min(remaining, default_s)
+
+
+class IngestServicer(ingest_pb2_grpc.IngestServiceServicer):
+    def __init__(self, store: Store, core: IngestCore, authenticator: Authenticator, max_in_flight: int = 64):
+        self.store = store
+        self.core = core
+        self.auth = authenticator
+        self.max_in_flight = max_in_flight
+
+    def RegisterAgent(self, request, context):
+        principal = self.auth.of_context(context)
+        try:
+            agent_id = validate.check_agent_id(request.agent_id, "agent_id")
+        except ValidationError as error:
+            _abort(context, answer_for_invalid(error))
+        if len(request.description) > 1000:
+            _abort(context, Answer(grpc.StatusCode.INVALID_ARGUMENT, "description: longer than 1000 characters",
+                                   "description"))
+        if not principal.may_write_as(agent_id):
+            _abort(context, Answer(grpc.StatusCode.PERMISSION_DENIED,
+                                   f"this token may not register agent {agent_id!r}", "agent_id"))
+        agent = self.store.register_agent(agent_id, request.description)
+        return ingest_pb2.RegisterAgentResponse(
+            agent_id=agent.agent_id, created=agent.created, has_keyframes=agent.last_keyframe_seq is not None,
+            last_keyframe_seq=agent.last_keyframe_seq or 0, server_time=time.time(),
+            limits=limits_message(self.core.limits))
+
+    def Submit(self, request, context):
+        principal = self.auth.of_context(context)
+        answer = self.core.finish(self.core.start(request, principal),
+                                  _deadline(context, self.core.limits.server_deadline_s))
+        if answer.code is not grpc.StatusCode.OK:
+            _abort(context, answer)
+        return answer.ack(request.request_id)
+
+    def Stream(self, request_iterator, context):
+        principal = self.auth.of_context(context)
+        pending: queue.Queue = queue.Queue(maxsize=self.max_in_flight)
+
+        def read_requests() -> None:  # pipelining: keep reading while earlier writes commit
+            try:
+                for request in request_iterator:
+                    pending.put((request.request_id, self.core.start(request, principal)))
+            except Exception:  # noqa: BLE001 - the client went away or cancelled
+                pass
+            finally:
+                pending.put(None)
+
+        threading.Thread(target=read_requests, name="ingest-stream-reader", daemon=True).start()
+        while (item := pending.get()) is not None:
+            request_id, started = item
+            yield self.core.finish(started, _deadline(context, self.core.limits.server_deadline_s)).ack(request_id)
+
+
+def _abort(context: grpc.ServicerContext, answer: Answer):
+    if answer.field:
+        context.set_trailing_metadata(((FIELD_METADATA_KEY, answer.field),))
+    context.abort(answer.code, answer.message)
+
+
+class TransformsServicer(transforms_pb2_grpc.TransformsServiceServicer):
+    """Streams stored pose-graph revisions; polls the store, since the SLAM worker is another process."""
+
+    def __init__(self, store: Store, authenticator: Authenticator, stopping: threading.Event, poll_s: float = 0.2):
+        self.store = store
+        self.auth = authenticator
+        self.stopping = stopping
+        self.poll_s = poll_s
+
+    def _authorise(self, context) -> None:
+        if "transforms" not in self.auth.of_context(context).scopes:
+            context.abort(grpc.StatusCode.PERMISSION_DENIED, "this token may not read transforms")
+
+    def Subscribe(self, request, context):
+        self._authorise(context)
+        last = request.after_revision
+        agents = list(request.agent_ids) or None
+        while context.is_active() and not self.stopping.is_set():
+            revisions = self.store.pose_revisions_after(last, agents, limit=50)
+            for revision in revisions:
+                yield pose_revision_message(revision)
+                last = revision.revision
+            if not revisions:
+                self.stopping.wait(self.poll_s)
+
+    def GetLatest(self, request, context):
+        self._authorise(context)
+        latest = self.store.latest_pose_revision(list(request.agent_ids) or None)
+        if latest is None:
+            context.abort(grpc.StatusCode.NOT_FOUND, "no pose-graph revision yet (the SLAM worker has published none)")
+        return pose_revision_message(latest)
+
+
+__all__ = ["IngestServicer", "TransformsServicer", "IngestCore", "Answer", "transforms_pb2"]

@@ -1,0 +1,187 @@
+"""Protobuf messages -> store records, refusing anything malformed with the field it concerns.
+
+Pure functions: no gRPC, no SQL. Every check raises urbansg.errors.ValidationError naming the
+dotted field path, so the servicer can answer INVALID_ARGUMENT / RESOURCE_EXHAUSTED / OUT_OF_RANGE.
+"""
+from __future__ import annotations
+
+import hashlib
+import math
+import re
+import struct
+
+import numpy as np
+
+from graph_store.records import (
+    Box3, DynamicObservationRecord, KeyframeRecord, ObservationBatchRecord, StaticObservationRecord,
+)
+from urbansg.config import IngestSettings
+from urbansg.errors import ValidationError
+from urbansg.geometry import matrix_from_tq, rotation_error
+
+AGENT_ID = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+MAX_INT64 = (1 << 63) - 1
+QUATERNION_TOLERANCE = 1e-6
+
+
+def check_agent_id(value: str, field: str) -> str:
+    if not AGENT_ID.match(value):
+        raise ValidationError(field, f"{value!r} is not 1-64 characters of A-Z a-z 0-9 _ . -")
+    return value
+
+
+def _check_int64(value: int, field: str) -> int:
+    if value > MAX_INT64:
+        raise ValidationError(field, f"{value} exceeds 2^63-1")
+    return value
+
+
+def _finite(value: float, field: str) -> float:
+    if not math.isfinite(value):
+        raise ValidationError(field, f"must be finite, got {value}")
+    return float(value)
+
+
+def _vector(msg, field: str) -> tuple[float, float, float]:
+    return (_finite(msg.x, f"{field}.x"), _finite(msg.y, f"{field}.y"), _finite(msg.z, f"{field}.z"))
+
+
+def _quaternion(msg, field: str) -> tuple[float, float, float, float]:
+    q = tuple(_finite(getattr(msg, c), f"{field}.{c}") for c in "wxyz")
+    norm = math.sqrt(sum(c * c for c in q))
+    if abs(norm - 1.0) > QUATERNION_TOLERANCE:
+        raise ValidationError(field, f"quaternion must have unit norm, got |q| = {norm:.9g}")
+    return q
+
+
+def transform_matrix(msg, field: str, limits: IngestSettings) -> np.ndarray:
+    """A validated 4x4 float64 rigid transform from a common.Transform."""
+    which = msg.WhichOneof("representation")
+    if which is None:
+        raise ValidationError(field, "required: give matrix or translation_rotation")
+    if which == "translation_rotation":
+        tr = msg.translation_rotation
+        if not tr.HasField("rotation"):
+            raise ValidationError(f"{field}.translation_rotation.rotation", "required")
+        t = _vector(tr.translation, f"{field}.translation_rotation.translation")
+        return matrix_from_tq(t, _quaternion(tr.rotation, f"{field}.translation_rotation.rotation"))
+    values = list(msg.matrix.m)
+    mfield = f"{field}.matrix.m"
+    if len(values) != 16:
+        raise ValidationError(mfield, f"needs 16 values (row-major 4x4), got {len(values)}")
+    T = np.array(values, dtype=np.float64).reshape(4, 4)
+    if not np.isfinite(T).all():
+        raise ValidationError(mfield, "all 16 values must be finite")
+    if not np.allclose(T[3], (0, 0, 0, 1), atol=1e-9):
+        raise ValidationError(mfield, f"last row must be 0 0 0 1, got {T[3].tolist()}")
+    error = rotation_error(T[:3, :3])
+    if error > limits.rotation_tolerance:
+        raise ValidationError(mfield, f"rotation block is not a proper rotation (orthonormal, det +1): "
+                                      f"error {error:.3g} > tolerance {limits.rotation_tolerance:g}")
+    return T
+
+
+def point_bytes(msg, field: str, max_points: int, *, required: bool) -> tuple[int, bytes, bytes | None]:
+    """(count, xyzi bytes, labels bytes or None) of a validated common.PointCloud."""
+    count = msg.point_count
+    if count == 0:
+        if required or msg.xyzi:
+            raise ValidationError(f"{field}.point_count", "must be > 0 (the scan is empty)")
+        return 0, b"", None
+    if count > max_points:
+        raise ValidationError(f"{field}.point_count", f"{count} points exceed the limit of {max_points}", too_large=True)
+    if len(msg.xyzi) != 16 * count:
+        raise ValidationError(f"{field}.xyzi", f"holds {len(msg.xyzi)} bytes; {count} points need {16 * count} "
+                                               "(little-endian float32 x, y, z, intensity)")
+    points = np.frombuffer(msg.xyzi, dtype="<f4").reshape(count, 4)
+    bad = int((~np.isfinite(points).all(axis=1)).sum())
+    if bad == count:
+        raise ValidationError(f"{field}.xyzi", "every point is NaN or infinite")
+    if bad:
+        raise ValidationError(f"{field}.xyzi", f"{bad} of {count} points have non-finite values; drop them before sending")
+    labels = None
+    if msg.labels:
+        if len(msg.labels) != 4 * count:
+            raise ValidationError(f"{field}.labels", f"holds {len(msg.labels)} bytes; {count} points need {4 * count}")
+        labels = bytes(msg.labels)
+    return count, bytes(msg.xyzi), labels
+
+
+def _box(msg, field: str) -> Box3:
+    center = _vector(msg.center, f"{field}.center")
+    size = _vector(msg.size, f"{field}.size")
+    if min(size) <= 0:
+        raise ValidationError(f"{field}.size", f"side lengths must be > 0, got {size}")
+    q = _quaternion(msg.orientation, f"{field}.orientation") if msg.HasField("orientation") else (1.0, 0.0, 0.0, 0.0)
+    return Box3(center, size, q)
+
+
+def _label(value: str, field: str, limits: IngestSettings) -> str:
+    text = value.strip()
+    if not text:
+        raise ValidationError(field, "must not be empty")
+    if len(text) > limits.max_label_chars:
+        raise ValidationError(field, f"longer than {limits.max_label_chars} characters")
+    return text
+
+
+def _score(value: float, field: str) -> float:
+    if not (math.isfinite(value) and 0.0 <= value <= 1.0):
+        raise ValidationError(field, f"must be in [0, 1], got {value}")
+    return float(value)
+
+
+def keyframe_record(msg, limits: IngestSettings, now: float) -> KeyframeRecord:
+    agent_id = check_agent_id(msg.agent_id, "keyframe.agent_id")
+    seq = _check_int64(msg.seq, "keyframe.seq")
+    stamp = _finite(msg.stamp, "keyframe.stamp")
+    if not (now - limits.max_past_s <= stamp <= now + limits.max_future_s):
+        raise ValidationError("keyframe.stamp", f"{stamp:.3f} is outside the accepted window "
+                              f"[now - {limits.max_past_s:g} s, now + {limits.max_future_s:g} s] (server time {now:.3f})",
+                              out_of_range=True)
+    if not msg.HasField("T_odom_keyframe"):
+        raise ValidationError("keyframe.T_odom_keyframe", "required")
+    T = transform_matrix(msg.T_odom_keyframe, "keyframe.T_odom_keyframe", limits)
+    if not msg.HasField("scan"):
+        raise ValidationError("keyframe.scan", "required")
+    count, xyzi, labels = point_bytes(msg.scan, "keyframe.scan", limits.max_points, required=True)
+    digest = hashlib.sha256()
+    for part in (agent_id.encode(), struct.pack("<Qd", seq, stamp), T.astype("<f8").tobytes(), xyzi, labels or b""):
+        digest.update(part)
+    return KeyframeRecord(agent_id, seq, stamp, T, count, xyzi, labels, digest.hexdigest())
+
+
+def _static(msg, field: str, limits: IngestSettings) -> StaticObservationRecord:
+    label = _label(msg.label, f"{field}.label", limits)
+    score = _score(msg.score, f"{field}.score")
+    box = _box(msg.box, f"{field}.box") if msg.HasField("box") else None
+    count, xyzi, _ = point_bytes(msg.points, f"{field}.points", limits.max_object_points, required=False)
+    if box is None and count == 0:
+        raise ValidationError(f"{field}.box", "required when no points are given")
+    position = box.center if box else tuple(float(v) for v in np.frombuffer(xyzi, "<f4").reshape(-1, 4)[:, :3].mean(0))
+    return StaticObservationRecord(label, score, position, box, count, xyzi or None, msg.camera_id)
+
+
+def _dynamic(msg, field: str, limits: IngestSettings) -> DynamicObservationRecord:
+    if not msg.HasField("centroid"):
+        raise ValidationError(f"{field}.centroid", "required")
+    stamp = _finite(msg.stamp, f"{field}.stamp")
+    return DynamicObservationRecord(
+        _check_int64(msg.track_instance_id, f"{field}.track_instance_id"), msg.camera_id,
+        _label(msg.label, f"{field}.label", limits), _score(msg.score, f"{field}.score"),
+        _vector(msg.centroid, f"{field}.centroid"),
+        _box(msg.box, f"{field}.box") if msg.HasField("box") else None, stamp if stamp > 0 else None)
+
+
+def observation_batch_record(msg, limits: IngestSettings) -> ObservationBatchRecord:
+    agent_id = check_agent_id(msg.agent_id, "observations.agent_id")
+    keyframe_seq = _check_int64(msg.keyframe_seq, "observations.keyframe_seq")
+    total = len(msg.static_objects) + len(msg.dynamic_objects)
+    if total > limits.max_observations:
+        raise ValidationError("observations", f"{total} observations exceed the limit of {limits.max_observations}",
+                              too_large=True)
+    static = tuple(_static(o, f"observations.static_objects[{i}]", limits) for i, o in enumerate(msg.static_objects))
+    dynamic = tuple(_dynamic(o, f"observations.dynamic_objects[{i}]", limits)
+                    for i, o in enumerate(msg.dynamic_objects))
+    digest = hashlib.sha256(msg.SerializeToString(deterministic=True)).hexdigest()
+    return ObservationBatchRecord(agent_id, keyframe_seq, msg.batch, static, dynamic, digest)

@@ -1,0 +1,91 @@
+"""The single writer: a bounded queue of validated records, committed in groups.
+
+Handlers enqueue and wait for their record's future; the writer thread takes up to
+``batch_max`` queued records, commits them in one transaction, and resolves the futures only
+after the commit. A group that fails as a whole is retried record by record, so one poisoned
+record cannot take the others down with it.
+"""
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+from concurrent.futures import Future
+
+from graph_store.records import WriteOutcome
+from graph_store.store import Store
+
+log = logging.getLogger(__name__)
+
+
+class Overloaded(Exception):
+    """The write queue stayed full; the caller should answer RESOURCE_EXHAUSTED."""
+
+
+class IngestWriter:
+    def __init__(self, store: Store, queue_size: int = 512, batch_max: int = 64, queue_wait_s: float = 0.5):
+        self.store = store
+        self.batch_max = batch_max
+        self.queue_wait_s = queue_wait_s
+        self._queue: queue.Queue = queue.Queue(maxsize=queue_size)
+        self._stopping = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="ingest-writer", daemon=True)
+        self.commits = 0
+
+    def start(self) -> "IngestWriter":
+        self._thread.start()
+        return self
+
+    def submit(self, record) -> Future:
+        """Queue one record; its future resolves to a WriteOutcome after commit."""
+        if self._stopping.is_set():
+            raise Overloaded("the server is shutting down")
+        future: Future = Future()
+        try:
+            self._queue.put((record, future), timeout=self.queue_wait_s)
+        except queue.Full:
+            raise Overloaded(f"the write queue is full ({self._queue.maxsize} waiting); retry later") from None
+        return future
+
+    def stop(self, timeout: float = 30.0) -> None:
+        """Commit what is queued, then stop."""
+        self._stopping.set()
+        self._thread.join(timeout)
+
+    def _take_group(self) -> list:
+        try:
+            group = [self._queue.get(timeout=0.1)]
+        except queue.Empty:
+            return []
+        while len(group) < self.batch_max:
+            try:
+                group.append(self._queue.get_nowait())
+            except queue.Empty:
+                break
+        return group
+
+    def _run(self) -> None:
+        while not (self._stopping.is_set() and self._queue.empty()):
+            group = self._take_group()
+            if group:
+                self._commit(group)
+
+    def _commit(self, group: list) -> None:
+        records = [record for record, _ in group]
+        try:
+            outcomes = self.store.write_ingest(records)
+        except Exception:  # noqa: BLE001 - fall back to one transaction per record
+            log.exception("group commit of %d records failed; retrying one by one", len(records))
+            outcomes = [self._commit_one(record) for record in records]
+        self.commits += 1
+        for (_, future), outcome in zip(group, outcomes):
+            if isinstance(outcome, WriteOutcome):
+                future.set_result(outcome)
+            else:
+                future.set_exception(outcome)
+
+    def _commit_one(self, record):
+        try:
+            return self.store.write_ingest([record])[0]
+        except Exception as exc:  # noqa: BLE001 - reported to that record's caller only
+            return exc

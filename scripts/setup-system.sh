@@ -1,0 +1,37 @@
+#!/usr/bin/env bash
+# System packages the project needs, from Debian's archive (idempotent; fast when all is present).
+#   libusb-1.0-0, libgomp1  : shared libraries open3d loads
+#   postgresql-<major>-postgis-3 : PostGIS for the running PostgreSQL server (only with --postgres)
+set -euo pipefail
+
+want_postgres=0
+[ "${1:-}" = "--postgres" ] && want_postgres=1
+
+as_root() { if [ "$(id -u)" -eq 0 ]; then "$@"; else sudo "$@"; fi; }
+
+missing=()
+for pkg in libusb-1.0-0 libgomp1; do
+  dpkg -s "$pkg" >/dev/null 2>&1 || missing+=("$pkg")
+done
+
+pg_ready() { pg_isready -q -h 127.0.0.1 -p 5432 2>/dev/null; }
+
+if [ "$want_postgres" = 1 ]; then
+  if ! pg_ready; then
+    echo "setup-system: starting the local PostgreSQL server"
+    for version in $(ls /etc/postgresql 2>/dev/null); do
+      as_root pg_ctlcluster --skip-systemctl-redirect "$version" main start || true
+    done
+    for _ in $(seq 1 30); do pg_ready && break; sleep 1; done
+    pg_ready || { echo "setup-system: PostgreSQL is not running on 127.0.0.1:5432" >&2; exit 1; }
+  fi
+  major=$(psql -At -h 127.0.0.1 -U postgres -d postgres -c "SHOW server_version_num" | awk '{print int($1 / 10000)}')
+  has_postgis=$(psql -At -h 127.0.0.1 -U postgres -d postgres -c "SELECT count(*) FROM pg_available_extensions WHERE name = 'postgis'")
+  [ "$has_postgis" = "1" ] || missing+=("postgresql-${major}-postgis-3")
+fi
+
+if [ "${#missing[@]}" -gt 0 ]; then
+  echo "setup-system: installing ${missing[*]}"
+  as_root apt-get update -qq
+  as_root env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${missing[@]}" >/dev/null
+fi

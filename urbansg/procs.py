@@ -1,0 +1,34 @@
+"""Helpers for starting and waiting on server processes on loopback."""
+from __future__ import annotations
+
+import socket
+import subprocess
+import time
+
+import grpc
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def wait_healthy(address: str, process: subprocess.Popen | None = None, timeout_s: float = 30.0) -> None:
+    """Block until the gRPC health check answers SERVING (or the process dies / time runs out)."""
+    channel = grpc.insecure_channel(address)
+    deadline = time.monotonic() + timeout_s
+    try:
+        while time.monotonic() < deadline:
+            if process is not None and process.poll() is not None:
+                raise RuntimeError(f"the server process exited with code {process.returncode}")
+            try:
+                response = health_pb2_grpc.HealthStub(channel).Check(health_pb2.HealthCheckRequest(), timeout=0.5)
+                if response.status == health_pb2.HealthCheckResponse.SERVING:
+                    return
+            except grpc.RpcError:
+                time.sleep(0.1)
+        raise RuntimeError(f"the server at {address} was not healthy within {timeout_s:g} s")
+    finally:
+        channel.close()
