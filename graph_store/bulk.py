@@ -50,9 +50,24 @@ def _duckdb_insert(conn: sa.Connection, table: str, columns: Mapping[str, Sequen
 
 
 def _postgres_copy(conn: sa.Connection, table: str, columns: Mapping[str, Sequence]) -> None:
+    """Binary COPY: bytea goes over as raw bytes, not hex text (3x less to parse for a scan)."""
     raw = conn.connection.driver_connection
     names = list(columns)
+    types = _postgres_column_types(conn, table)
     with raw.cursor() as cursor:
-        with cursor.copy(f"COPY {table} ({', '.join(names)}) FROM STDIN") as copy:
+        with cursor.copy(f"COPY {table} ({', '.join(names)}) FROM STDIN (FORMAT BINARY)") as copy:
+            copy.set_types([types[name] for name in names])
             for row in zip(*columns.values()):
                 copy.write_row(row)
+
+
+_PG_TYPES: dict[tuple[str, str], dict[str, str]] = {}
+
+
+def _postgres_column_types(conn: sa.Connection, table: str) -> dict[str, str]:
+    key = (str(conn.engine.url), table)
+    if key not in _PG_TYPES:
+        rows = conn.execute(sa.text("SELECT column_name, udt_name FROM information_schema.columns "
+                                    "WHERE table_schema = current_schema() AND table_name = :t"), {"t": table}).all()
+        _PG_TYPES[key] = {r.column_name: r.udt_name for r in rows}
+    return _PG_TYPES[key]

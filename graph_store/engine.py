@@ -11,6 +11,9 @@ from sqlalchemy.engine import make_url
 from urbansg.errors import StoreError, StoreLockedError
 
 
+DUCKDB_CHECKPOINT_THRESHOLD = "1GB"
+
+
 def normalise_url(url: str) -> str:
     """Accept ``postgresql://`` and ``postgres://`` (psycopg 3 driver) and ``duckdb:///PATH``."""
     if url.startswith("postgres://"):
@@ -65,6 +68,10 @@ def _duckdb_engine(url: str, *, read_only: bool) -> sa.Engine:
     @sa.event.listens_for(engine, "connect")
     def _load_spatial(dbapi_connection, _record):  # every connection needs the extension loaded
         dbapi_connection.execute(f"LOAD '{extension}'")
+        if not read_only:
+            # The default 16 MB threshold checkpoints every ~50 scans and caps ingest near 170 keyframes/s;
+            # the writer checkpoints when idle instead (Store.checkpoint_if_idle), see docs/BENCHMARKS.md.
+            dbapi_connection.execute(f"SET checkpoint_threshold = '{DUCKDB_CHECKPOINT_THRESHOLD}'")
 
     _probe_lock(engine, url)
     return engine

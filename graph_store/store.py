@@ -12,13 +12,14 @@ import threading
 import time
 from collections.abc import Iterable, Sequence
 from contextlib import contextmanager
+from pathlib import Path
 
 import sqlalchemy as sa
 
 from graph_store import backends
 from graph_store.bulk import bulk_insert
 from graph_store.columns import POSE_FIELDS, box_columns, pose_columns, pose_from_row
-from graph_store.engine import create_store_engine, dialect_of, normalise_url
+from graph_store.engine import create_store_engine, dialect_of, duckdb_path, normalise_url
 from graph_store.migrate import require_head
 from graph_store.records import (
     AgentRecord, AgentTransformRecord, KeyframePoseRecord, KeyframeRecord, ObservationBatchRecord,
@@ -61,6 +62,20 @@ class Store:
     def read(self):
         with self.engine.connect() as conn:
             yield conn
+
+    def checkpoint(self, min_wal_bytes: int = 64 << 20) -> bool:
+        """DuckDB: fold the write-ahead log into the database file once it exceeds ``min_wal_bytes``.
+
+        Called by the ingest writer when it is idle, so checkpoints do not stall bursts of writes.
+        PostgreSQL checkpoints by itself; returns whether a checkpoint ran.
+        """
+        path = duckdb_path(self.url) if self.dialect == "duckdb" else None
+        wal = Path(f"{path}.wal") if path else None
+        if wal is None or not wal.exists() or wal.stat().st_size < min_wal_bytes:
+            return False
+        with self.write() as conn:
+            conn.exec_driver_sql("CHECKPOINT")
+        return True
 
     # -- agents ------------------------------------------------------------------------------
     def register_agent(self, agent_id: str, description: str = "") -> AgentRecord:

@@ -84,27 +84,26 @@ def transform_matrix(msg, field: str, limits: IngestSettings) -> np.ndarray:
 def point_bytes(msg, field: str, max_points: int, *, required: bool) -> tuple[int, bytes, bytes | None]:
     """(count, xyzi bytes, labels bytes or None) of a validated common.PointCloud."""
     count = msg.point_count
+    xyzi = msg.xyzi  # each attribute access copies the bytes: read it once
     if count == 0:
-        if required or msg.xyzi:
+        if required or xyzi:
             raise ValidationError(f"{field}.point_count", "must be > 0 (the scan is empty)")
         return 0, b"", None
     if count > max_points:
         raise ValidationError(f"{field}.point_count", f"{count} points exceed the limit of {max_points}", too_large=True)
-    if len(msg.xyzi) != 16 * count:
-        raise ValidationError(f"{field}.xyzi", f"holds {len(msg.xyzi)} bytes; {count} points need {16 * count} "
+    if len(xyzi) != 16 * count:
+        raise ValidationError(f"{field}.xyzi", f"holds {len(xyzi)} bytes; {count} points need {16 * count} "
                                                "(little-endian float32 x, y, z, intensity)")
-    points = np.frombuffer(msg.xyzi, dtype="<f4").reshape(count, 4)
-    bad = int((~np.isfinite(points).all(axis=1)).sum())
-    if bad == count:
-        raise ValidationError(f"{field}.xyzi", "every point is NaN or infinite")
-    if bad:
+    points = np.frombuffer(xyzi, dtype="<f4").reshape(count, 4)
+    if not math.isfinite(points.sum(dtype=np.float64)):  # fast path; a NaN or inf anywhere poisons the sum
+        bad = int((~np.isfinite(points).all(axis=1)).sum())
+        if bad == count:
+            raise ValidationError(f"{field}.xyzi", "every point is NaN or infinite")
         raise ValidationError(f"{field}.xyzi", f"{bad} of {count} points have non-finite values; drop them before sending")
-    labels = None
-    if msg.labels:
-        if len(msg.labels) != 4 * count:
-            raise ValidationError(f"{field}.labels", f"holds {len(msg.labels)} bytes; {count} points need {4 * count}")
-        labels = bytes(msg.labels)
-    return count, bytes(msg.xyzi), labels
+    labels = msg.labels or None
+    if labels is not None and len(labels) != 4 * count:
+        raise ValidationError(f"{field}.labels", f"holds {len(labels)} bytes; {count} points need {4 * count}")
+    return count, xyzi, labels
 
 
 def _box(msg, field: str) -> Box3:

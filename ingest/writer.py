@@ -10,12 +10,14 @@ from __future__ import annotations
 import logging
 import queue
 import threading
+import time
 from concurrent.futures import Future
 
 from graph_store.records import WriteOutcome
 from graph_store.store import Store
 
 log = logging.getLogger(__name__)
+IDLE_CHECKPOINT_S = 1.0  # checkpoint after this long without writes
 
 
 class Overloaded(Exception):
@@ -65,10 +67,21 @@ class IngestWriter:
         return group
 
     def _run(self) -> None:
+        idle_since = time.monotonic()
         while not (self._stopping.is_set() and self._queue.empty()):
             group = self._take_group()
             if group:
                 self._commit(group)
+                idle_since = time.monotonic()
+            elif time.monotonic() - idle_since > IDLE_CHECKPOINT_S:
+                self._checkpoint()
+                idle_since = time.monotonic()
+
+    def _checkpoint(self) -> None:
+        try:
+            self.store.checkpoint()
+        except Exception:  # noqa: BLE001 - a failed checkpoint is retried at the next idle moment
+            log.exception("idle checkpoint failed")
 
     def _commit(self, group: list) -> None:
         records = [record for record, _ in group]

@@ -87,7 +87,7 @@ def _register_optional_commands() -> None:
     import importlib
     import importlib.util
 
-    for module in ("sim.cli",):
+    for module in ("sim.cli", "agent.cli", "slam.cli"):
         if importlib.util.find_spec(module.split(".")[0]) and importlib.util.find_spec(module):
             importlib.import_module(module).register(app)
 

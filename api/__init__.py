@@ -1,0 +1,1 @@
+"""The query and audit API (issue 7)."""

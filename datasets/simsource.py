@@ -1,0 +1,22 @@
+"""A simulated agent as a FrameSource; agents of one simulation share its world and traffic."""
+from __future__ import annotations
+
+from typing import Iterator
+
+from datasets.base import Frame
+from sim.run import Simulation
+
+
+class SimAgentSource:
+    def __init__(self, sim: Simulation, agent: int, name: str) -> None:
+        if not 0 <= agent < sim.n_agents:
+            raise IndexError(f"agent {agent} not in 0..{sim.n_agents - 1}")
+        self.sim = sim
+        self.agent = agent
+        self.name = f"{name}#agent{agent}"
+
+    def __len__(self) -> int:
+        return self.sim.config.frames
+
+    def __iter__(self) -> Iterator[Frame]:
+        return self.sim.frames(self.agent)

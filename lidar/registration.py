@@ -1,0 +1,84 @@
+"""Scan registration with small_gicp (measured best here: see ../shared/REFERENCE.md).
+
+Prepare each scan once (voxel downsampling, covariances, k-d tree) and reuse it for every
+alignment it takes part in; preparing costs about as much as one alignment.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import small_gicp
+
+
+@dataclass(frozen=True)
+class RegistrationConfig:
+    voxel_size: float = 0.25  # downsampling before covariance estimation
+    num_neighbors: int = 10  # for covariance estimation
+    max_correspondence_distance: float = 1.0
+    max_iterations: int = 30
+    num_threads: int = 2
+    registration_type: str = "GICP"  # or "VGICP", "PLANE_ICP", "ICP"
+
+
+@dataclass(frozen=True)
+class PreparedScan:
+    """A downsampled scan with covariances and a k-d tree, ready to be a source or a target."""
+
+    cloud: small_gicp.PointCloud
+    tree: small_gicp.KdTree
+
+    @property
+    def points(self) -> np.ndarray:
+        """(N, 3) float64 downsampled points."""
+        return np.asarray(self.cloud.points())[:, :3]
+
+    def __len__(self) -> int:
+        return self.cloud.size()
+
+
+@dataclass(frozen=True)
+class RegistrationResult:
+    T_target_source: np.ndarray  # 4x4 float64
+    converged: bool
+    iterations: int
+    num_inliers: int
+    inlier_ratio: float  # num_inliers / source points
+    error: float  # the optimiser's final cost (sum over inliers)
+    fitness: float  # mean squared distance of source points to their nearest target point within the gate
+
+
+def prepare_scan(points: np.ndarray, config: RegistrationConfig = RegistrationConfig()) -> PreparedScan:
+    """``points``: (N, >=3) in the scan's own frame; only x, y, z are used."""
+    xyz = np.ascontiguousarray(np.asarray(points)[:, :3], dtype=np.float64)
+    if len(xyz) < config.num_neighbors + 1:
+        raise ValueError(f"a scan needs more than {config.num_neighbors} points to register, got {len(xyz)}")
+    cloud, tree = small_gicp.preprocess_points(xyz, downsampling_resolution=config.voxel_size,
+                                               num_neighbors=config.num_neighbors, num_threads=config.num_threads)
+    return PreparedScan(cloud, tree)
+
+
+def register(target: PreparedScan, source: PreparedScan, T_target_source_init: np.ndarray | None = None,
+             config: RegistrationConfig = RegistrationConfig(), fitness_gate: float = 5.0) -> RegistrationResult:
+    """Align ``source`` onto ``target``; the result maps source-frame points into the target frame.
+
+    ``fitness`` follows the loop-verification criterion of the method: the mean squared residual of
+    source points whose nearest target point lies within ``fitness_gate`` metres (inf if none does).
+    """
+    init = np.eye(4) if T_target_source_init is None else np.asarray(T_target_source_init, dtype=np.float64)
+    result = small_gicp.align(target.cloud, source.cloud, target.tree, init_T_target_source=init,
+                              registration_type=config.registration_type,
+                              max_correspondence_distance=config.max_correspondence_distance,
+                              num_threads=config.num_threads, max_iterations=config.max_iterations)
+    T = np.asarray(result.T_target_source, dtype=np.float64)
+    return RegistrationResult(T, bool(result.converged), int(result.iterations), int(result.num_inliers),
+                              result.num_inliers / max(len(source), 1), float(result.error),
+                              fitness_score(target, source, T, fitness_gate))
+
+
+def fitness_score(target: PreparedScan, source: PreparedScan, T_target_source: np.ndarray, gate: float = 5.0) -> float:
+    moved = source.points @ T_target_source[:3, :3].T + T_target_source[:3, 3]
+    indices, sq_dists = target.tree.batch_nearest_neighbor_search(moved, num_threads=1)
+    sq = np.asarray(sq_dists, dtype=np.float64)
+    inliers = sq[sq <= gate * gate]
+    return float(inliers.mean()) if len(inliers) else float("inf")

@@ -1,0 +1,74 @@
+"""Spinning multi-beam LiDAR by ray casting. Default: Velodyne HDL-32E-like.
+
+The sweep is taken at one instant (no motion distortion); points are in the sensor frame
+(x forward, y left, z up). Noise is added along the ray; dropped returns are removed.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from datasets import classes as C
+from datasets.classes import pack_labels
+from sim.raycast import WorldCaster
+
+# rough diffuse reflectivity per class, so intensity carries some meaning
+REFLECTIVITY = {C.ROAD: 0.15, C.SIDEWALK: 0.25, C.BUILDING: 0.4, C.VEGETATION: 0.5, C.TRUNK: 0.3, C.POLE: 0.6,
+                C.TRAFFIC_SIGN: 0.95, C.TRAFFIC_LIGHT: 0.5, C.CAR: 0.7, C.MOVING_CAR: 0.7,
+                C.MOVING_BICYCLIST: 0.4, C.MOVING_PERSON: 0.35}
+
+
+@dataclass(frozen=True)
+class LidarModel:
+    beams: int = 32
+    elevation_max_deg: float = 10.67
+    elevation_min_deg: float = -30.67
+    rate_hz: float = 10.0
+    azimuth_steps: int = 2170  # 0.166 deg: 32 x 2170 = 69,440 rays per sweep
+    max_range: float = 100.0
+    min_range: float = 1.0
+    range_noise_std: float = 0.02  # metres, along the ray
+    dropout: float = 0.02  # probability a return is lost
+
+    def directions(self) -> np.ndarray:
+        """(beams*azimuth_steps, 3) unit rays in the sensor frame, beam-major within each azimuth."""
+        elev = np.radians(np.linspace(self.elevation_max_deg, self.elevation_min_deg, self.beams))
+        az = np.arange(self.azimuth_steps) * (2 * np.pi / self.azimuth_steps)
+        A, E = np.meshgrid(az, elev, indexing="ij")
+        return np.stack([np.cos(E) * np.cos(A), np.cos(E) * np.sin(A), np.sin(E)], -1).reshape(-1, 3)
+
+
+@dataclass(frozen=True)
+class Sweep:
+    points: np.ndarray  # (N,4) float32 x y z intensity, sensor frame
+    labels: np.ndarray  # (N,) uint32 class | instance << 16
+
+
+class Lidar:
+    def __init__(self, caster: WorldCaster, model: LidarModel = LidarModel()) -> None:
+        self.caster = caster
+        self.model = model
+        self._dirs = model.directions()
+        self._refl = np.zeros(256, np.float32)
+        for k, v in REFLECTIVITY.items():
+            self._refl[k] = v
+
+    def sweep(self, T_world_lidar: np.ndarray, t: float, rng: np.random.Generator) -> Sweep:
+        m = self.model
+        R = T_world_lidar[:3, :3]
+        dirs_w = (self._dirs @ R.T).astype(np.float32)
+        hits = self.caster.cast(T_world_lidar[:3, 3], dirs_w, t)
+        r = hits.t.astype(np.float64)
+        keep = np.isfinite(r) & (r <= m.max_range) & (r >= m.min_range)
+        if m.dropout > 0:
+            keep &= rng.random(len(r)) >= m.dropout
+        idx = np.flatnonzero(keep)
+        rk = r[idx]
+        if m.range_noise_std > 0:
+            rk = rk + rng.normal(0.0, m.range_noise_std, len(idx))
+        xyz = self._dirs[idx] * rk[:, None]
+        sem = hits.semantic[idx]
+        intensity = np.clip(self._refl[np.clip(sem, 0, 255)] * (0.3 + 0.7 * hits.cos_incidence[idx]), 0, 1)
+        points = np.column_stack([xyz, intensity]).astype(np.float32)
+        return Sweep(points, pack_labels(sem, hits.instance[idx]))

@@ -1,0 +1,101 @@
+"""A multi-agent simulation: world, routes, LiDAR, cameras and detector -> Frames per agent."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Iterator
+
+import numpy as np
+
+from datasets.base import CameraFrame, Frame
+from datasets.tum import read_tum
+from sim.camera import MaskRenderer, surround_rig
+from sim.detector import DetectorParams, SimDetector, instance_views
+from sim.geometry import box_corners
+from sim.lidar import Lidar, LidarModel
+from sim.raycast import WorldCaster
+from sim.routes import GraphRoute, TrajectoryRoute, overlapping_routes
+from sim.world import World
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    seed: int = 1
+    agents: int = 3
+    frames: int = 50  # per agent, at the LiDAR rate
+    lidar: LidarModel = field(default_factory=LidarModel)
+    lidar_height: float = 1.8  # sensor above the ground
+    cameras: int = 4  # 0 = no cameras, no detections
+    camera_width: int = 640
+    camera_height: int = 360
+    camera_hfov_deg: float = 90.0
+    detector: DetectorParams = field(default_factory=DetectorParams)
+    speed: float = 8.0  # m/s along planned routes
+    stagger_s: float = 3.0  # agent i starts i * stagger_s seconds after agent 0
+    trajectories: tuple[str, ...] = ()  # TUM files; agent i follows file i when given
+    nthreads: int = 0  # open3d ray-casting threads, 0 = all cores
+
+
+def T_vehicle_lidar(height: float) -> np.ndarray:
+    T = np.eye(4)
+    T[2, 3] = height
+    return T
+
+
+class Simulation:
+    def __init__(self, world: World, config: SimConfig = SimConfig()) -> None:
+        self.world = world
+        self.config = config
+        rng = np.random.default_rng([config.seed, 7])
+        n_planned = max(config.agents - len(config.trajectories), 0)
+        planned = overlapping_routes(world.graph, n_planned, rng, world.layout.drive_side, speed=config.speed,
+                                     stagger_s=config.stagger_s) if n_planned else []
+        given = [TrajectoryRoute(read_tum(p), t_start=i * config.stagger_s) for i, p in enumerate(config.trajectories)]
+        self.routes: list[GraphRoute | TrajectoryRoute] = (given + planned)[: max(config.agents, len(given))]
+        self.caster = WorldCaster(world, nthreads=config.nthreads)
+        self.lidar = Lidar(self.caster, config.lidar)
+        self.cameras = surround_rig(config.camera_width, config.camera_height, config.camera_hfov_deg,
+                                    n_cameras=config.cameras) if config.cameras else ()
+        self.renderers = [MaskRenderer(self.caster, c) for c in self.cameras]
+        self.T_vehicle_lidar = T_vehicle_lidar(config.lidar_height)
+        self._static_boxes = {o.id: (o.kind, box_corners(o.center, o.size, o.yaw)) for o in world.objects}
+
+    @property
+    def n_agents(self) -> int:
+        return len(self.routes)
+
+    def agent_id(self, i: int) -> str:
+        return f"agent{i}"
+
+    def stamps(self, i: int) -> np.ndarray:
+        return self.routes[i].t_start + np.arange(self.config.frames) / self.config.lidar.rate_hz
+
+    def gt_T_world_lidar(self, i: int, t: float) -> np.ndarray:
+        return self.routes[i].T_world_vehicle(t) @ self.T_vehicle_lidar
+
+    def boxes_at(self, t: float) -> dict[int, tuple[str, np.ndarray]]:
+        boxes = dict(self._static_boxes)
+        if self.world.actors:
+            xy, yaw = self.caster.actors.states(t)
+            for a, p, y in zip(self.world.actors, xy, yaw):
+                boxes[a.id] = (a.kind, box_corners((p[0], p[1], a.size[2] / 2), a.size, float(y)))
+        return boxes
+
+    def frames(self, i: int) -> Iterator[Frame]:
+        """Agent i's frames in order (its detector keeps track state across them)."""
+        detector = SimDetector(self.config.detector, seed=[self.config.seed, i, 11])
+        T_lidar_vehicle = np.linalg.inv(self.T_vehicle_lidar)
+        for k, t in enumerate(self.stamps(i)):
+            T_world_vehicle = self.routes[i].T_world_vehicle(float(t))
+            T_world_lidar = T_world_vehicle @ self.T_vehicle_lidar
+            sweep = self.lidar.sweep(T_world_lidar, float(t), np.random.default_rng([self.config.seed, i, k]))
+            cams, dets = [], {}
+            boxes = self.boxes_at(float(t)) if self.renderers else {}
+            for cam, renderer in zip(self.cameras, self.renderers):
+                T_world_camera = T_world_vehicle @ cam.T_vehicle_camera
+                masks = renderer.render(T_world_camera, float(t))
+                cams.append(CameraFrame(cam.camera_id, cam.intrinsics, T_lidar_vehicle @ cam.T_vehicle_camera,
+                                        None, masks.instance, masks.semantic))
+                views = instance_views(masks.instance, boxes, np.linalg.inv(T_world_camera), cam.intrinsics.K)
+                dets[cam.camera_id] = detector.detect(cam.camera_id, views, masks.instance.shape)
+            yield Frame(self.agent_id(i), k, float(t), sweep.points, sweep.labels, tuple(cams),
+                        dets if self.renderers else None, T_world_lidar)

@@ -1,0 +1,1 @@
+"""The collaborative SLAM worker (issue 5)."""

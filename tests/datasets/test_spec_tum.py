@@ -1,0 +1,50 @@
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
+
+from datasets.base import DatasetError, FrameSource
+from datasets.spec import open_agents, open_dataset, parse_spec
+from datasets.tum import read_tum, write_tum
+
+
+def test_spec_strings():
+    assert parse_spec("sim:procedural?seed=3&agents=2").options == {"seed": 3, "agents": 2}
+    s = parse_spec("sim:osm:/a/b.osm?seed=1&trajectory=x.tum&trajectory=y.tum")
+    assert (s.kind, s.path, s.options["trajectories"]) == ("sim-osm", "/a/b.osm", ["x.tum", "y.tum"])
+    assert parse_spec("kitti:/data/07").path == "/data/07"
+    for bad in ("sim:mars", "kitti:", "sim:procedural?colour=3", "nuscenes:/x", "kitti:/x?seed=1"):
+        with pytest.raises(DatasetError):
+            parse_spec(bad)
+
+
+def test_sim_spec_opens_one_source_per_agent():
+    opts = dict(frames=2, cameras=0)
+    agents = open_agents("sim:procedural?seed=3&agents=3&blocks=2", **opts)
+    assert len(agents) == 3 and all(isinstance(a, FrameSource) for a in agents)
+    assert agents[0].sim is agents[2].sim  # one world, one traffic for all agents
+    one = open_dataset("sim:procedural?seed=3&agents=3&blocks=2", agent=1, **opts)
+    frames = list(one)
+    assert len(frames) == len(one) == 2 and frames[0].agent_id == "agent1"
+    assert frames[0].points.dtype == np.float32 and frames[0].points.shape[1] == 4
+    assert frames[0].detections is None and frames[0].cameras == ()
+    with pytest.raises(DatasetError):
+        open_dataset("sim:procedural?seed=3&agents=3&blocks=2", agent=5, **opts)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.lists(st.tuples(st.floats(-1e3, 1e3), st.floats(-1e3, 1e3), st.floats(-10, 10),
+                          st.floats(-np.pi, np.pi)), min_size=1, max_size=5))
+def test_tum_round_trip(tmp_path_factory, rows):
+    path = tmp_path_factory.mktemp("tum") / "t.tum"
+    poses = np.tile(np.eye(4), (len(rows), 1, 1))
+    for T, (x, y, z, yaw) in zip(poses, rows):
+        T[:3, :3] = Rotation.from_euler("zyx", [yaw, 0.3, -0.2]).as_matrix()
+        T[:3, 3] = [x, y, z]
+    stamps = np.arange(len(rows)) * 0.1
+    write_tum(path, stamps, poses)
+    back = read_tum(path)
+    assert np.allclose(back.stamps, stamps) and np.allclose(back.poses, poses, atol=1e-5)
