@@ -52,22 +52,21 @@ def current_revision(url: str) -> str | None:
         engine.dispose()
 
 
-def upgrade_engine(engine: sa.Engine, target: str = "head") -> str:
+def _migrate(engine: sa.Engine, step, target: str) -> str:
     config = _alembic_config()
     with engine.begin() as connection:
         config.attributes["connection"] = connection
-        command.upgrade(config, target)
+        step(config, target)
     with engine.connect() as connection:
         return revision_of(connection) or "base"
+
+
+def upgrade_engine(engine: sa.Engine, target: str = "head") -> str:
+    return _migrate(engine, command.upgrade, target)
 
 
 def downgrade_engine(engine: sa.Engine, target: str) -> str:
-    config = _alembic_config()
-    with engine.begin() as connection:
-        config.attributes["connection"] = connection
-        command.downgrade(config, target)
-    with engine.connect() as connection:
-        return revision_of(connection) or "base"
+    return _migrate(engine, command.downgrade, target)
 
 
 def upgrade_to_head(url: str) -> str:

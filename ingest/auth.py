@@ -152,17 +152,18 @@ def _refusal(handler, message: str):
                    response_serializer=handler.response_serializer)
 
 
-def require_safe_binding(listen: str, insecure: bool) -> None:
-    """Insecure mode is for loopback development only; never the silent default elsewhere."""
-    if not insecure:
-        return
+def is_loopback(listen: str) -> bool:
     host = listen.rsplit(":", 1)[0].strip("[]")
     if host == "localhost":
-        return
+        return True
     try:
-        loopback = ipaddress.ip_address(host).is_loopback
+        return ipaddress.ip_address(host).is_loopback
     except ValueError:
-        loopback = False
-    if not loopback:
+        return False
+
+
+def require_safe_binding(listen: str, insecure: bool) -> None:
+    """Insecure mode is for loopback development only; never the silent default elsewhere."""
+    if insecure and not is_loopback(listen):
         raise UrbansgError(f"--insecure (no authentication) is refused on the non-loopback address {listen}: "
                            "configure tokens (URBANSG_TOKENS or --tokens-file) or listen on 127.0.0.1")

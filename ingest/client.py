@@ -47,9 +47,13 @@ class ClientStats:
     ack_latencies_s: list[float] = field(default_factory=list)
 
 
-def channel_for(address: str, token: str | None) -> grpc.Channel:
+def channel_for(address: str, token: str | None, root_certificates: bytes | None = None) -> grpc.Channel:
+    """A channel that sends the bearer token on every call; TLS when ``root_certificates`` (PEM) is given."""
     options = [("grpc.max_send_message_length", 64 << 20), ("grpc.max_receive_message_length", 64 << 20)]
-    channel = grpc.insecure_channel(address, options=options)
+    if root_certificates is None:
+        channel = grpc.insecure_channel(address, options=options)
+    else:
+        channel = grpc.secure_channel(address, grpc.ssl_channel_credentials(root_certificates), options=options)
     if token:
         return grpc.intercept_channel(channel, _BearerToken(token))
     return channel
@@ -87,7 +91,8 @@ class AgentClient:
     """One agent's connection. Use ``with AgentClient(...) as client:``; ``flush()`` waits for all acks."""
 
     def __init__(self, address: str, agent_id: str, token: str | None = None, *, send_queue_size: int = 256,
-                 max_in_flight: int = 128, reconnect_backoff_s: float = 0.2, max_backoff_s: float = 5.0):
+                 max_in_flight: int = 128, reconnect_backoff_s: float = 0.2, max_backoff_s: float = 5.0,
+                 root_certificates: bytes | None = None):
         self.address = address
         self.agent_id = agent_id
         self.token = token
@@ -99,7 +104,7 @@ class AgentClient:
         self._ids = itertools.count(1)
         self._closing = threading.Event()
         self._backoff = (reconnect_backoff_s, max_backoff_s)
-        self._channel = channel_for(address, token)
+        self._channel = channel_for(address, token, root_certificates)
         self._stub = ingest_pb2_grpc.IngestServiceStub(self._channel)
         self._thread: threading.Thread | None = None
 

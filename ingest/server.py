@@ -13,7 +13,7 @@ from grpc_reflection.v1alpha import reflection
 from graph_store import open_store
 from graph_store.migrate import upgrade_to_head
 from graph_store.store import Store
-from ingest.auth import AuthInterceptor, Authenticator, TokenRegistry, require_safe_binding
+from ingest.auth import AuthInterceptor, Authenticator, TokenRegistry, is_loopback as _is_loopback, require_safe_binding
 from ingest.servicers import IngestCore, IngestServicer, TransformsServicer
 from ingest.writer import IngestWriter
 from urbansg.config import Settings
@@ -64,7 +64,7 @@ class IngestServer:
             TransformsServicer(store, self.authenticator, self.stopping), self.server)
         health_pb2_grpc.add_HealthServicer_to_server(self.health, self.server)
         reflection.enable_server_reflection((*SERVICE_NAMES, health.SERVICE_NAME, reflection.SERVICE_NAME), self.server)
-        self.port = self.server.add_insecure_port(settings.listen)
+        self.port = _bind(self.server, settings)
         if self.port == 0:
             raise UrbansgError(f"cannot listen on {settings.listen} (address in use or invalid)")
 
@@ -85,12 +85,32 @@ class IngestServer:
         self.store.close()
 
 
+def _bind(server: grpc.Server, settings: Settings) -> int:
+    if bool(settings.tls_cert) != bool(settings.tls_key):
+        raise UrbansgError("TLS needs both --tls-cert and --tls-key (URBANSG_TLS_CERT, URBANSG_TLS_KEY)")
+    if not settings.tls_cert:
+        if not settings.insecure and not _is_loopback(settings.listen):
+            log.warning("serving plaintext gRPC on %s: bearer tokens cross the network unencrypted; "
+                        "give --tls-cert/--tls-key", settings.listen)
+        return server.add_insecure_port(settings.listen)
+    try:
+        credentials = grpc.ssl_server_credentials([(settings.tls_key.read_bytes(), settings.tls_cert.read_bytes())])
+    except OSError as exc:
+        raise UrbansgError(f"cannot read the TLS key or certificate: {exc}") from exc
+    return server.add_secure_port(settings.listen, credentials)
+
+
 def run_server(settings: Settings, *, upgrade: bool = False) -> None:
     """Serve until SIGTERM or SIGINT, then drain."""
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     if upgrade:
         upgrade_to_head(settings.db)
-    server = IngestServer(settings, open_store(settings.db)).start()
+    store = open_store(settings.db)
+    try:
+        server = IngestServer(settings, store).start()
+    except BaseException:
+        store.close()
+        raise
     print(f"urbansg serving {settings.db} on {settings.listen.rsplit(':', 1)[0]}:{server.port}", flush=True)
     done = threading.Event()
     for signum in (signal.SIGTERM, signal.SIGINT):

@@ -46,11 +46,14 @@ def serve_cmd(
     tokens_file: Optional[str] = typer.Option(None, help="bearer-token file (JSON)"),
     insecure: bool = typer.Option(False, help="development only: no authentication (loopback only)"),
     upgrade: bool = typer.Option(False, help="upgrade the schema to head before serving"),
+    tls_cert: Optional[str] = typer.Option(None, help="PEM certificate chain (serve TLS)"),
+    tls_key: Optional[str] = typer.Option(None, help="PEM private key"),
 ) -> None:
     """Run the gRPC ingest server until SIGTERM/SIGINT (in-flight calls are drained)."""
     from ingest.server import run_server
 
-    settings = load_settings(db=db, listen=listen, tokens_file=tokens_file, insecure=insecure or None)
+    settings = load_settings(db=db, listen=listen, tokens_file=tokens_file, insecure=insecure or None,
+                             tls_cert=tls_cert, tls_key=tls_key)
     run_server(settings, upgrade=upgrade)
 
 

@@ -43,6 +43,8 @@ class Settings(BaseSettings):
     tokens: str | None = Field(None, description="bearer tokens as 'agent_id=token,...' ('*reader=token' for read scope)")
     tokens_file: Path | None = Field(None, description="JSON file {token: {agent_id, scopes}} or {agent_id: token}")
     insecure: bool = Field(False, description="development only: no authentication; refused on non-loopback addresses")
+    tls_cert: Path | None = Field(None, description="PEM certificate chain: serve TLS instead of plaintext")
+    tls_key: Path | None = Field(None, description="PEM private key for tls_cert")
     data: Path | None = Field(None, description="folder of the shared real data (KITTI, OSM) for tests and demos")
     ingest: IngestSettings = IngestSettings()
     query: QuerySettings = QuerySettings()

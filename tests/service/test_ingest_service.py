@@ -263,3 +263,33 @@ def test_oversize_message_is_resource_exhausted(start_server):
         stub(address).Submit(keyframe_request("a1", 0, NOW, pose(), scan(8000)), timeout=5)
     assert info.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
     assert srv.store.count_rows("keyframes") == 0
+
+
+def test_tls_with_tokens(tmp_path):
+    import subprocess
+
+    from graph_store.migrate import upgrade_to_head
+    from helpers import make_settings
+    from ingest.server import IngestServer
+
+    key, cert = tmp_path / "key.pem", tmp_path / "cert.pem"
+    subprocess.run(["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", str(key), "-out", str(cert),
+                    "-days", "1", "-subj", "/CN=localhost", "-addext", "subjectAltName=DNS:localhost"],
+                   check=True, capture_output=True)
+    url = f"duckdb:///{tmp_path / 'tls.duckdb'}"
+    upgrade_to_head(url)
+    settings = make_settings(url).model_copy(update={"listen": "localhost:0", "tls_cert": cert, "tls_key": key})
+    server = IngestServer(settings, open_store(url)).start()
+    try:
+        address = f"localhost:{server.port}"
+        with AgentClient(address, "a1", TOKENS["a1"], root_certificates=cert.read_bytes()) as client:
+            client.register()
+            client.send_keyframe(0, NOW, pose(), scan())
+            assert client.flush(20) and client.stats.acked == 1
+        with pytest.raises(grpc.RpcError) as info:  # a plaintext client cannot talk to the TLS port
+            stub(address).RegisterAgent(ingest_pb2.RegisterAgentRequest(agent_id="a1"), timeout=3)
+        assert info.value.code() == grpc.StatusCode.UNAVAILABLE
+    finally:
+        server.stop(grace_s=1.0)
+    with open_store(url) as store:
+        assert store.keyframe_counts() == {"a1": 1}
