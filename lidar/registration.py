@@ -5,7 +5,7 @@ alignment it takes part in; preparing costs about as much as one alignment.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import small_gicp
@@ -19,6 +19,7 @@ class RegistrationConfig:
     max_iterations: int = 30
     num_threads: int = 2
     registration_type: str = "GICP"  # or "VGICP", "PLANE_ICP", "ICP"
+    vgicp_voxel_size: float = 1.0  # Gaussian voxel size of the target for VGICP
 
 
 @dataclass(frozen=True)
@@ -27,6 +28,15 @@ class PreparedScan:
 
     cloud: small_gicp.PointCloud
     tree: small_gicp.KdTree
+    _voxel_maps: dict = field(default_factory=dict, compare=False, repr=False)  # leaf size -> GaussianVoxelMap
+
+    def voxel_map(self, leaf_size: float) -> small_gicp.GaussianVoxelMap:
+        """The scan as a Gaussian voxel map (VGICP target), built once per leaf size."""
+        if leaf_size not in self._voxel_maps:
+            voxels = small_gicp.GaussianVoxelMap(leaf_size)
+            voxels.insert(self.cloud)
+            self._voxel_maps[leaf_size] = voxels
+        return self._voxel_maps[leaf_size]
 
     @property
     def points(self) -> np.ndarray:
@@ -58,22 +68,43 @@ def prepare_scan(points: np.ndarray, config: RegistrationConfig = RegistrationCo
     return PreparedScan(cloud, tree)
 
 
+def prepare_downsampled(points: np.ndarray, config: RegistrationConfig = RegistrationConfig(),
+                        tree: small_gicp.KdTree | None = None) -> PreparedScan:
+    """Like ``prepare_scan`` for points that are already voxel-downsampled (no second voxel grid).
+
+    ``tree``: a k-d tree already built over exactly these points (e.g. for outlier removal), reused.
+    """
+    xyz = np.ascontiguousarray(np.asarray(points)[:, :3], dtype=np.float64)
+    if len(xyz) < config.num_neighbors + 1:
+        raise ValueError(f"a scan needs more than {config.num_neighbors} points to register, got {len(xyz)}")
+    cloud = small_gicp.PointCloud(xyz)
+    tree = tree if tree is not None else small_gicp.KdTree(cloud, num_threads=config.num_threads)
+    small_gicp.estimate_covariances(cloud, tree, num_neighbors=config.num_neighbors, num_threads=config.num_threads)
+    return PreparedScan(cloud, tree)
+
+
 def register(target: PreparedScan, source: PreparedScan, T_target_source_init: np.ndarray | None = None,
-             config: RegistrationConfig = RegistrationConfig(), fitness_gate: float = 5.0) -> RegistrationResult:
+             config: RegistrationConfig = RegistrationConfig(), fitness_gate: float | None = 5.0) -> RegistrationResult:
     """Align ``source`` onto ``target``; the result maps source-frame points into the target frame.
 
     ``fitness`` follows the loop-verification criterion of the method: the mean squared residual of
     source points whose nearest target point lies within ``fitness_gate`` metres (inf if none does).
+    ``fitness_gate=None`` skips that extra nearest-neighbour pass (fitness is then NaN), e.g. for odometry.
     """
     init = np.eye(4) if T_target_source_init is None else np.asarray(T_target_source_init, dtype=np.float64)
-    result = small_gicp.align(target.cloud, source.cloud, target.tree, init_T_target_source=init,
-                              registration_type=config.registration_type,
-                              max_correspondence_distance=config.max_correspondence_distance,
-                              num_threads=config.num_threads, max_iterations=config.max_iterations)
+    if config.registration_type == "VGICP":  # small_gicp runs VGICP only against a Gaussian voxel map
+        result = small_gicp.align(target.voxel_map(config.vgicp_voxel_size), source.cloud, init_T_target_source=init,
+                                  max_correspondence_distance=config.max_correspondence_distance,
+                                  num_threads=config.num_threads, max_iterations=config.max_iterations)
+    else:
+        result = small_gicp.align(target.cloud, source.cloud, target.tree, init_T_target_source=init,
+                                  registration_type=config.registration_type,
+                                  max_correspondence_distance=config.max_correspondence_distance,
+                                  num_threads=config.num_threads, max_iterations=config.max_iterations)
     T = np.asarray(result.T_target_source, dtype=np.float64)
     return RegistrationResult(T, bool(result.converged), int(result.iterations), int(result.num_inliers),
                               result.num_inliers / max(len(source), 1), float(result.error),
-                              fitness_score(target, source, T, fitness_gate))
+                              fitness_score(target, source, T, fitness_gate) if fitness_gate is not None else float("nan"))
 
 
 def fitness_score(target: PreparedScan, source: PreparedScan, T_target_source: np.ndarray, gate: float = 5.0) -> float:
