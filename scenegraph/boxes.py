@@ -1,0 +1,146 @@
+"""Oriented boxes in the world: yaw about the world up axis (z), exact overlap volume and IoU.
+
+A box observed in a keyframe frame is moved into the world through ``T_world_keyframe``; its heading
+is the world-ground-plane direction of its rotated x axis. Pitch and roll of the result are dropped
+(static objects stand on a near-level ground), so a world box is a yaw-rotated rectangle in x-y
+times a z interval. Overlap volume = area of the intersection of the two rectangles (convex polygon
+clipping, Sutherland-Hodgman) x the overlap of the z intervals: exact for such boxes.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+
+from graph_store.records import Box3
+
+
+@dataclass(frozen=True)
+class GroundBox:
+    """World box: centre, size = (length along yaw, width, height), yaw about world z (radians)."""
+
+    center: tuple[float, float, float]
+    size: tuple[float, float, float]
+    yaw: float
+
+    @property
+    def volume(self) -> float:
+        return self.size[0] * self.size[1] * self.size[2]
+
+    def footprint(self) -> np.ndarray:
+        """(4, 2) corners in counter-clockwise order."""
+        return np.array(self.corners)
+
+    @cached_property
+    def corners(self) -> tuple[tuple[float, float], ...]:
+        """Counter-clockwise footprint corners as plain floats (the overlap test runs on these)."""
+        c, s = math.cos(self.yaw), math.sin(self.yaw)
+        hl, hw = self.size[0] / 2, self.size[1] / 2
+        x, y = self.center[0], self.center[1]
+        return tuple((x + c * u - s * v, y + s * u + c * v) for u, v in ((hl, hw), (-hl, hw), (-hl, -hw), (hl, -hw)))
+
+    def z_range(self) -> tuple[float, float]:
+        return self.center[2] - self.size[2] / 2, self.center[2] + self.size[2] / 2
+
+    def xy_radius(self) -> float:
+        return math.hypot(self.size[0], self.size[1]) / 2
+
+    def to_box3(self) -> Box3:
+        half = self.yaw / 2
+        return Box3(self.center, self.size, (math.cos(half), 0.0, 0.0, math.sin(half)))
+
+
+def rotation_from_quat(quat_wxyz) -> np.ndarray:
+    w, x, y, z = (float(v) for v in quat_wxyz)
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    if not n > 0:
+        raise ValueError(f"box quaternion {quat_wxyz!r} has no length")
+    w, x, y, z = w / n, x / n, y / n, z / n
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+
+
+def box_in_world(box: Box3, T_world_keyframe: np.ndarray, min_extent: float = 0.0) -> GroundBox:
+    R_world_box = T_world_keyframe[:3, :3] @ rotation_from_quat(box.quat_wxyz)
+    center = T_world_keyframe[:3, :3] @ np.asarray(box.center, dtype=float) + T_world_keyframe[:3, 3]
+    heading = R_world_box[:, 0]
+    size = tuple(max(float(v), min_extent) for v in box.size)
+    return GroundBox(tuple(float(v) for v in center), size, math.atan2(heading[1], heading[0]))
+
+
+def ground_box(box: Box3, min_extent: float = 0.0) -> GroundBox:
+    """A box already in the world frame."""
+    return box_in_world(box, np.eye(4), min_extent)
+
+
+def polygon_area(poly) -> float:
+    """Signed area (positive counter-clockwise) of a sequence of (x, y) vertices."""
+    n = len(poly)
+    if n < 3:
+        return 0.0
+    return 0.5 * sum(poly[i][0] * poly[(i + 1) % n][1] - poly[(i + 1) % n][0] * poly[i][1] for i in range(n))
+
+
+def clip_convex(subject, clip) -> list[tuple[float, float]]:
+    """Intersection of two convex counter-clockwise polygons (Sutherland-Hodgman), as a vertex list."""
+    out = [(float(p[0]), float(p[1])) for p in subject]
+    for i in range(len(clip)):
+        if not out:
+            break
+        ax, ay = clip[i]
+        bx, by = clip[(i + 1) % len(clip)]
+        ex, ey = bx - ax, by - ay
+        inp, out = out, []
+        side = [ex * (py - ay) - ey * (px - ax) for px, py in inp]  # >= 0: left of the edge = inside
+        for k in range(len(inp)):
+            p, q = inp[k], inp[(k + 1) % len(inp)]
+            sp, sq = side[k], side[(k + 1) % len(inp)]
+            if sp >= 0:
+                out.append(p)
+            if (sp >= 0) != (sq >= 0):
+                t = sp / (sp - sq)
+                out.append((p[0] + t * (q[0] - p[0]), p[1] + t * (q[1] - p[1])))
+    return out
+
+
+def overlap_volume(a: GroundBox, b: GroundBox) -> float:
+    """Exact intersection volume of two yaw-rotated boxes."""
+    (a0, a1), (b0, b1) = a.z_range(), b.z_range()
+    dz = min(a1, b1) - max(a0, b0)
+    if dz <= 0:
+        return 0.0
+    if math.dist(a.center[:2], b.center[:2]) > a.xy_radius() + b.xy_radius():
+        return 0.0
+    return max(polygon_area(clip_convex(a.corners, b.corners)), 0.0) * dz
+
+
+def overlap_ratio(a: GroundBox, b: GroundBox) -> float:
+    """Overlap volume / volume of the smaller box (CURB-OSG's association measure)."""
+    smaller = min(a.volume, b.volume)
+    return overlap_volume(a, b) / smaller if smaller > 0 else 0.0
+
+
+def iou(a: GroundBox, b: GroundBox) -> float:
+    inter = overlap_volume(a, b)
+    union = a.volume + b.volume - inter
+    return inter / union if union > 0 else 0.0
+
+
+def fuse_boxes(boxes: list[GroundBox]) -> GroundBox:
+    """Robust fusion, independent of the order given: component-wise median centre and size, and the
+    doubled-angle circular mean yaw (a box looks the same turned by 180 degrees). A member whose yaw
+    is nearer 90 degrees off is turned by 90 degrees first (length and width swapped)."""
+    key = sorted(boxes, key=lambda g: (g.center, g.size, g.yaw))  # same float sums for any input order
+    doubled = sum(complex(math.cos(2 * g.yaw), math.sin(2 * g.yaw)) for g in key)
+    yaw = 0.5 * math.atan2(doubled.imag, doubled.real) if abs(doubled) > 1e-9 else key[0].yaw
+    sizes = []
+    for g in key:
+        off = (g.yaw - yaw + math.pi / 2) % math.pi - math.pi / 2  # in [-90, 90) degrees
+        swapped = abs(off) > math.pi / 4
+        sizes.append((g.size[1], g.size[0], g.size[2]) if swapped else g.size)
+    center = np.median(np.array([g.center for g in key]), axis=0)
+    size = np.median(np.array(sizes), axis=0)
+    return GroundBox(tuple(float(v) for v in center), tuple(float(v) for v in size), yaw)

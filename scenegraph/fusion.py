@@ -1,0 +1,257 @@
+"""Static object fusion: observations of one class whose world boxes overlap become one object.
+
+Definition (independent of observation order): the overlap graph has an edge between two observations
+of the same canonical class when overlap volume / smaller box volume >= ``overlap_threshold`` (boxes in
+the world through their keyframe's current pose; see ``scenegraph.boxes``). Objects = connected
+components of that graph; an object's box = ``fuse_boxes`` of its members (medians). Chains are
+allowed: A-B and B-C overlapping make one object even if A and C do not.
+
+Incremental: a spatial hash grid (cells of ``grid_cell_m`` in x-y, per class) gives overlap candidates.
+When keyframes move, only their observations are re-placed, and only the components that contained
+them or that they now touch are recomputed: the cost scales with what moved, not with the map.
+Object identities are kept by ``scenegraph.identity`` (largest shared set of observations) and every
+change is reported as events the store can record (create, update, retransform, merge, split, delete).
+"""
+from __future__ import annotations
+
+import math
+from collections import defaultdict
+from dataclasses import dataclass, field
+from typing import Hashable, Iterable, Mapping
+
+import numpy as np
+
+from graph_store.records import Box3
+from scenegraph.boxes import GroundBox, box_in_world, fuse_boxes, overlap_ratio
+from scenegraph.config import FusionParams
+from scenegraph.identity import FusedObject, FusionDiff, resolve_identities
+from urbansg.errors import ValidationError
+
+
+@dataclass(frozen=True)
+class StaticObservation:
+    """One detection of a static object. ``obs_id`` values must be unique and mutually sortable."""
+
+    obs_id: Hashable
+    label: str  # canonical class (scenegraph.labels)
+    box: Box3  # in the keyframe frame
+    keyframe: Hashable  # e.g. (agent_id, seq)
+    score: float = 1.0  # carried for the builder; association does not weigh it
+
+
+@dataclass
+class _Stats:
+    overlap_tests: int = 0
+    moved_observations: int = 0
+    recomputed_observations: int = 0
+    extra: dict = field(default_factory=dict)
+
+
+def _check_pose(key, T) -> np.ndarray:
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise ValidationError(f"poses[{key!r}]", "T_world_keyframe must be a finite 4x4 array")
+    return T
+
+
+class FusionState:
+    """The static object layer, kept current under new observations and pose revisions."""
+
+    def __init__(self, params: FusionParams = FusionParams(), first_object_id: int = 1) -> None:
+        self.params = params
+        self._obs: dict[Hashable, StaticObservation] = {}
+        self._world: dict[Hashable, GroundBox] = {}
+        self._by_keyframe: dict[Hashable, set] = defaultdict(set)
+        self._poses: dict[Hashable, np.ndarray] = {}
+        self._grid: dict[tuple, set] = defaultdict(set)
+        self._cells: dict[Hashable, list[tuple]] = {}
+        self._adj: dict[Hashable, set] = {}
+        self._object_of: dict[Hashable, int] = {}
+        self._objects: dict[int, FusedObject] = {}
+        self._next_id = [first_object_id]
+
+    # -- queries -------------------------------------------------------------------------------
+    @property
+    def objects(self) -> Mapping[int, FusedObject]:
+        return dict(self._objects)
+
+    def object_of(self, obs_id: Hashable) -> int | None:
+        return self._object_of.get(obs_id)
+
+    def world_box(self, obs_id: Hashable) -> GroundBox:
+        return self._world[obs_id]
+
+    def __len__(self) -> int:
+        return len(self._objects)
+
+    # -- verbs ---------------------------------------------------------------------------------
+    def set_poses(self, poses: Mapping[Hashable, np.ndarray]) -> None:
+        """Poses of keyframes that have no observations yet (no diff: nothing moves)."""
+        for key, T in poses.items():
+            if self._by_keyframe.get(key):
+                raise ValidationError(f"poses[{key!r}]", "keyframe has observations; use apply_poses")
+            self._poses[key] = _check_pose(key, T)
+
+    def add_observations(self, observations: Iterable[StaticObservation],
+                         poses: Mapping[Hashable, np.ndarray] | None = None) -> FusionDiff:
+        """Insert observations (classes outside ``params.classes`` are ignored); ``poses`` may give the
+        poses of new keyframes. Returns the events of the objects they create, grow or merge."""
+        for key, T in (poses or {}).items():
+            if key in self._poses and self._by_keyframe.get(key) and not np.array_equal(self._poses[key], T):
+                raise ValidationError(f"poses[{key!r}]", "keyframe already placed; move it with apply_poses")
+            self._poses[key] = _check_pose(key, T)
+        fresh, ignored = [], 0
+        for i, ob in enumerate(observations):
+            if ob.label not in self.params.classes:
+                ignored += 1
+                continue
+            if ob.obs_id in self._obs:
+                raise ValidationError(f"observations[{i}].obs_id", f"{ob.obs_id!r} is already stored")
+            if ob.keyframe not in self._poses:
+                raise ValidationError(f"observations[{i}].keyframe", f"no pose for keyframe {ob.keyframe!r}")
+            fresh.append(ob)
+        if len({ob.obs_id for ob in fresh}) != len(fresh):
+            raise ValidationError("observations", "obs_id values repeat within the batch")
+        for ob in fresh:
+            self._obs[ob.obs_id] = ob
+            self._by_keyframe[ob.keyframe].add(ob.obs_id)
+            self._adj[ob.obs_id] = set()
+        stats = _Stats(extra={"ignored_observations": ignored})
+        touched = self._place([ob.obs_id for ob in fresh], stats)
+        return self._recompute(touched, set(), stats, cause="observations")
+
+    def apply_poses(self, changed: Mapping[Hashable, np.ndarray]) -> FusionDiff:
+        """A pose revision: re-transform the observations of the keyframes whose pose changed, then
+        split components that fell apart and merge those that now overlap."""
+        moved: list = []
+        for key, T in changed.items():
+            T = _check_pose(key, T)
+            if key in self._poses and np.array_equal(self._poses[key], T):
+                continue
+            self._poses[key] = T
+            moved.extend(self._by_keyframe.get(key, ()))
+        stats = _Stats(moved_observations=len(moved))
+        former = self._unplace(moved)
+        touched = self._place(moved, stats) | former
+        return self._recompute(touched, set(), stats, cause="poses")
+
+    def remove_observations(self, obs_ids: Iterable[Hashable]) -> FusionDiff:
+        gone = [o for o in obs_ids if o in self._obs]
+        former = self._unplace(gone)
+        for o in gone:
+            ob = self._obs.pop(o)
+            self._by_keyframe[ob.keyframe].discard(o)
+            del self._adj[o], self._world[o]
+        return self._recompute(former | set(gone), set(gone), _Stats(), cause="removal")
+
+    # -- internals -----------------------------------------------------------------------------
+    def _cells_of(self, label: str, g: GroundBox) -> list[tuple]:
+        cell, r = self.params.grid_cell_m, g.xy_radius()
+        x, y = g.center[0], g.center[1]
+        return [(label, i, j) for i in range(math.floor((x - r) / cell), math.floor((x + r) / cell) + 1)
+                for j in range(math.floor((y - r) / cell), math.floor((y + r) / cell) + 1)]
+
+    def _place(self, obs_ids: list, stats: _Stats) -> set:
+        """World boxes, grid cells and overlap edges of ``obs_ids``; returns them and their new neighbours."""
+        touched = set(obs_ids)
+        for o in obs_ids:
+            ob = self._obs[o]
+            g = box_in_world(ob.box, self._poses[ob.keyframe], self.params.min_extent_m)
+            self._world[o] = g
+            cells = self._cells_of(ob.label, g)
+            self._cells[o] = cells
+            candidates = set().union(*(self._grid[c] for c in cells))
+            for c in cells:
+                self._grid[c].add(o)
+            for other in candidates:
+                stats.overlap_tests += 1
+                if overlap_ratio(g, self._world[other]) >= self.params.overlap_threshold:
+                    self._adj[o].add(other)
+                    self._adj[other].add(o)
+                    touched.add(other)
+        return touched
+
+    def _unplace(self, obs_ids: list) -> set:
+        """Take observations out of the grid and the overlap graph; returns their former neighbours."""
+        former = set()
+        for o in obs_ids:
+            for c in self._cells.pop(o, ()):
+                self._grid[c].discard(o)
+                if not self._grid[c]:
+                    del self._grid[c]
+            for other in self._adj[o]:
+                self._adj[other].discard(o)
+                former.add(other)
+            self._adj[o] = set()
+        return former
+
+    def _components(self, seeds: set) -> list[frozenset]:
+        seen: set = set()
+        comps = []
+        for start in seeds:
+            if start in seen:
+                continue
+            comp, stack = {start}, [start]
+            while stack:
+                for nxt in self._adj[stack.pop()]:
+                    if nxt not in comp:
+                        comp.add(nxt)
+                        stack.append(nxt)
+            seen |= comp
+            comps.append(frozenset(comp))
+        return comps
+
+    def _recompute(self, touched: set, removed: set, stats: _Stats, cause: str) -> FusionDiff:
+        old_ids = {self._object_of[o] for o in touched if o in self._object_of}
+        seeds = {o for oid in old_ids for o in self._objects[oid].members} | touched
+        seeds -= removed
+        comps = self._components(seeds)
+        stats.recomputed_observations = sum(len(c) for c in comps)
+        geometry = {c: fuse_boxes([self._world[o] for o in c]) for c in comps}
+        old = {oid: self._objects[oid] for oid in old_ids}
+        diff = resolve_identities(old, comps, geometry, self._label_of, self._keyframes_of, self._take_id,
+                                  self.params.geometry_tolerance_m)
+        for oid in old_ids:
+            del self._objects[oid]
+        for o in removed:
+            self._object_of.pop(o, None)
+        for obj in diff.current:
+            self._objects[obj.object_id] = obj
+            for o in obj.members:
+                self._object_of[o] = obj.object_id
+        diagnostics = {"cause": cause, "overlap_tests": stats.overlap_tests,
+                       "moved_observations": stats.moved_observations,
+                       "recomputed_observations": stats.recomputed_observations,
+                       "components": len(comps), "objects_total": len(self._objects), **stats.extra}
+        return FusionDiff(diff.events, {o.object_id: o for o in diff.changed}, diff.removed, diagnostics)
+
+    def _label_of(self, members: frozenset) -> str:
+        return self._obs[next(iter(members))].label  # components never mix classes
+
+    def _keyframes_of(self, members: frozenset) -> int:
+        return len({self._obs[o].keyframe for o in members})
+
+    def _take_id(self) -> int:
+        self._next_id[0] += 1
+        return self._next_id[0] - 1
+
+
+def filter_object_points(points: np.ndarray, sensor_origin=(0.0, 0.0, 0.0),
+                         tolerance_m: float = FusionParams.point_range_tolerance_m) -> np.ndarray:
+    """Mask of an object's points to keep: drop points whose range from the sensor is more than
+    ``tolerance_m`` in front of or behind the median range (background and occluders leaking into a
+    2-D mask). ``points`` (N, >=3) in the sensor's frame or any frame with ``sensor_origin`` given."""
+    xyz = np.asarray(points, dtype=float)[:, :3]
+    if len(xyz) == 0:
+        return np.zeros(0, dtype=bool)
+    ranges = np.linalg.norm(xyz - np.asarray(sensor_origin, dtype=float), axis=1)
+    return np.abs(ranges - np.median(ranges)) <= tolerance_m
+
+
+def box_from_points(points: np.ndarray, min_extent: float = FusionParams.min_extent_m) -> Box3:
+    """Axis-aligned box (in the points' frame) around points, for observations that carry no box."""
+    xyz = np.asarray(points, dtype=float)[:, :3]
+    if len(xyz) == 0:
+        raise ValidationError("points", "no points to bound")
+    lo, hi = xyz.min(axis=0), xyz.max(axis=0)
+    return Box3(tuple(float(v) for v in (lo + hi) / 2), tuple(float(max(v, min_extent)) for v in hi - lo))

@@ -1,0 +1,140 @@
+"""Dynamic tracks: observations keyed by (agent, camera, tracker instance id), split at jumps,
+classified parked vs moving, and linked to the nearest road or intersection.
+
+Definitions:
+- a track is the observations of one key ordered by stamp (ties by position, so input order does not
+  matter); a step of >= ``jump_m`` (30 m) between consecutive observations starts a new track segment
+  (a tracker id re-used for another object, or a lost and re-found track);
+- motion extent = the largest ground-plane distance between any two positions of the segment (its
+  diameter; unlike path length it does not grow with position noise while the object stands still);
+  parked when the extent < ``parked_motion_m`` (8 m), moving otherwise;
+- a segment's label is the most frequent canonical label of its observations (ties alphabetically);
+- linking: the mean ground-plane distance of up to ``link_samples`` evenly spread positions to each
+  intersection (a point) and each road (its polyline); the nearest intersection wins when within
+  ``intersection_link_radius_m``, else the nearest road or intersection within ``link_max_distance_m``.
+"""
+from __future__ import annotations
+
+from collections import Counter, defaultdict
+from dataclasses import dataclass, field
+from typing import Hashable, Iterable
+
+import numpy as np
+from scipy.spatial import ConvexHull, QhullError
+from scipy.spatial.distance import pdist
+
+from scenegraph.config import TrackParams
+from scenegraph.roads import RoadGraph
+
+PARKED = "parked"
+MOVING = "moving"
+
+
+@dataclass(frozen=True)
+class DynamicObservation:
+    agent: str
+    camera: str
+    instance_id: int  # tracker instance id (per agent and camera)
+    stamp: float
+    position: tuple[float, float, float]  # world frame at observation time
+    label: str = ""  # canonical class
+    obs_id: Hashable = None
+
+
+@dataclass(frozen=True, eq=False)
+class Track:
+    key: tuple[str, int, str]  # (agent, tracker instance id, camera), as in CURB-OSG
+    segment: int  # 0, 1, ... after jumps
+    label: str
+    stamps: np.ndarray  # (N,)
+    positions: np.ndarray  # (N, 3)
+    motion_m: float
+    state: str  # PARKED | MOVING
+    obs_ids: tuple = ()
+
+    @property
+    def track_id(self) -> tuple:
+        return (*self.key, self.segment)
+
+
+@dataclass(frozen=True)
+class TrackSet:
+    tracks: tuple[Track, ...]
+    diagnostics: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class TrackLink:
+    track_id: tuple
+    kind: str  # "intersection" | "road"
+    target: int | tuple[int, int]  # intersection id, or the road's (end, end) ids
+    distance_m: float
+
+
+def motion_extent(positions: np.ndarray) -> float:
+    """Diameter of the positions in the ground plane."""
+    xy = np.asarray(positions, dtype=float)[:, :2]
+    if len(xy) < 2:
+        return 0.0
+    if len(xy) > 50:  # the diameter's ends are hull vertices
+        try:
+            xy = xy[ConvexHull(xy).vertices]
+        except QhullError:  # collinear: the ends are extremes in x or in y
+            xy = xy[[xy[:, 0].argmin(), xy[:, 0].argmax(), xy[:, 1].argmin(), xy[:, 1].argmax()]]
+    return float(pdist(xy).max()) if len(xy) > 1 else 0.0
+
+
+def build_tracks(observations: Iterable[DynamicObservation], params: TrackParams = TrackParams()) -> TrackSet:
+    by_key: dict[tuple, list[DynamicObservation]] = defaultdict(list)
+    for ob in observations:
+        by_key[(ob.agent, int(ob.instance_id), ob.camera)].append(ob)
+    tracks, jumps = [], 0
+    for key in sorted(by_key):
+        obs = sorted(by_key[key], key=lambda o: (o.stamp, o.position))
+        pos = np.array([o.position for o in obs], dtype=float)
+        steps = np.linalg.norm(np.diff(pos, axis=0), axis=1)
+        cuts = [0, *(np.flatnonzero(steps >= params.jump_m) + 1), len(obs)]
+        jumps += len(cuts) - 2
+        for segment, (a, b) in enumerate(zip(cuts[:-1], cuts[1:])):
+            part = obs[a:b]
+            extent = motion_extent(pos[a:b])
+            labels = Counter(o.label for o in part)
+            label = min(labels, key=lambda lab: (-labels[lab], lab))
+            tracks.append(Track(key, segment, label, np.array([o.stamp for o in part]), pos[a:b].copy(), extent,
+                                PARKED if extent < params.parked_motion_m else MOVING, tuple(o.obs_id for o in part)))
+    n_parked = sum(t.state == PARKED for t in tracks)
+    return TrackSet(tuple(tracks), {"keys": len(by_key), "jumps": jumps, "tracks": len(tracks),
+                                    "parked": n_parked, "moving": len(tracks) - n_parked})
+
+
+def _point_polyline_distance(points: np.ndarray, line: np.ndarray) -> np.ndarray:
+    """Ground-plane distance of each point to a polyline."""
+    a, b = line[:-1, :2], line[1:, :2]
+    if len(a) == 0:
+        return np.linalg.norm(points[:, :2] - line[0, :2], axis=1)
+    ab = b - a
+    t = np.einsum("pij,ij->pi", points[:, None, :2] - a[None], ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12)
+    nearest = a[None] + np.clip(t, 0, 1)[..., None] * ab[None]
+    return np.linalg.norm(points[:, None, :2] - nearest, axis=2).min(axis=1)
+
+
+def link_track(track: Track, roads: RoadGraph, params: TrackParams = TrackParams()) -> TrackLink | None:
+    n = len(track.positions)
+    pts = track.positions[np.unique(np.linspace(0, n - 1, min(params.link_samples, n)).astype(int))]
+    junctions = [(float(np.linalg.norm(pts[:, :2] - np.array(i.position[:2]), axis=1).mean()), i.intersection_id)
+                 for i in roads.intersections.values()]
+    streets = [(float(_point_polyline_distance(pts, r.polyline).mean()), r.ends) for r in roads.roads.values()]
+    options = [(d, "intersection", t) for d, t in junctions] + [(d, "road", t) for d, t in streets]
+    if not options:
+        return None
+    if junctions and min(junctions)[0] <= params.intersection_link_radius_m:
+        d, target = min(junctions)
+        return TrackLink(track.track_id, "intersection", target, d)
+    d, kind, target = min(options, key=lambda o: o[0])
+    return TrackLink(track.track_id, kind, target, d) if d <= params.link_max_distance_m else None
+
+
+def link_tracks(tracks: TrackSet, roads: RoadGraph, params: TrackParams = TrackParams()) -> tuple[TrackLink, ...]:
+    """The link of every track that has one within ``link_max_distance_m``."""
+    links = (link_track(t, roads, params) for t in tracks.tracks)
+    return tuple(link for link in links if link is not None)

@@ -1,0 +1,77 @@
+"""Dynamic tracks: jumps split, parked vs moving, order independence, linking to roads."""
+from __future__ import annotations
+
+import numpy as np
+
+from scenegraph.roads import build_road_graph
+from scenegraph.tracks import MOVING, PARKED, DynamicObservation, build_tracks, link_tracks, motion_extent
+
+
+def observations(xy, agent="a", camera="front", instance=5, label="car", t0=0.0):
+    return [DynamicObservation(agent, camera, instance, t0 + 0.1 * k, (float(x), float(y), 0.0), label, (agent, camera, instance, k))
+            for k, (x, y) in enumerate(xy)]
+
+
+def line(start, end, n):
+    return np.linspace(start, end, n)
+
+
+def test_a_40_m_jump_splits_the_track_in_two():
+    xy = np.vstack([line((0, 0), (10, 0), 20), line((50, 0), (60, 0), 20)])  # 40 m between the halves
+    tracks = build_tracks(observations(xy)).tracks
+    assert [t.segment for t in tracks] == [0, 1]
+    assert [len(t.stamps) for t in tracks] == [20, 20]
+    assert tracks[1].positions[0][0] == 50.0
+    assert len(build_tracks(observations(np.vstack([line((0, 0), (10, 0), 20), line((35, 0), (45, 0), 20)]))).tracks) == 1
+
+
+def test_a_car_that_moves_5_m_is_parked_and_20_m_moving():
+    (parked,) = build_tracks(observations(line((0, 0), (5, 0), 30))).tracks
+    (moving,) = build_tracks(observations(line((0, 0), (20, 0), 30))).tracks
+    assert (parked.state, moving.state) == (PARKED, MOVING)
+    assert np.isclose(parked.motion_m, 5.0) and np.isclose(moving.motion_m, 20.0)
+
+
+def test_position_noise_does_not_make_a_parked_car_move():
+    rng = np.random.default_rng(0)
+    xy = rng.normal((30.0, 4.0), 0.5, (400, 2))  # path length of this noise is hundreds of metres
+    (track,) = build_tracks(observations(xy)).tracks
+    assert track.state == PARKED and track.motion_m < 8.0
+    assert np.isclose(motion_extent(np.column_stack([xy, np.zeros(len(xy))])),
+                      max(np.linalg.norm(xy[:, None] - xy[None], axis=2).ravel()))
+
+
+def test_keys_are_agent_instance_camera_and_order_does_not_matter():
+    obs = (observations(line((0, 0), (20, 0), 10)) + observations(line((0, 5), (1, 5), 10), camera="left")
+           + observations(line((0, 9), (30, 9), 10), agent="b") + observations(line((0, 9), (1, 9), 10), instance=6))
+    labels = [DynamicObservation("a", "front", 5, 9.0, (20.5, 0.0, 0.0), "cyclist")]
+    ts = build_tracks(obs + labels)
+    assert {t.key for t in ts.tracks} == {("a", 5, "front"), ("a", 5, "left"), ("b", 5, "front"), ("a", 6, "front")}
+    assert {t.key: t.label for t in ts.tracks}[("a", 5, "front")] == "car"  # majority label
+    rng = np.random.default_rng(1)
+    shuffled = build_tracks([obs[i] for i in rng.permutation(len(obs))] + labels)
+    assert [(t.track_id, t.state, t.obs_ids) for t in shuffled.tracks] == [(t.track_id, t.state, t.obs_ids) for t in ts.tracks]
+    assert ts.diagnostics["tracks"] == 4
+
+
+def _polyline(*w, spacing=1.0):
+    pts = [np.array(w[0], float)]
+    for a, b in zip(w[:-1], w[1:]):
+        n = int(np.hypot(b[0] - a[0], b[1] - a[1]) / spacing)
+        pts += [np.array(a) + (np.array(b) - a) * t for t in np.linspace(0, 1, n + 1)[1:]]
+    xy = np.array(pts)
+    return np.column_stack([xy, np.zeros(len(xy))])
+
+
+def test_tracks_link_to_the_nearest_road_or_intersection():
+    roads = build_road_graph({"a": _polyline((0, -150), (0, 0), (200, 0), (200, 150))})
+    assert len(roads.intersections) == 2 and len(roads.roads) == 1
+    (road,) = roads.roads
+    near_junction = {i: x for i, x in roads.intersections.items() if np.hypot(*x.position[:2]) < 10}
+    obs = (observations(line((90, 3), (110, 3), 20), instance=1)  # along the road, 3 m off
+           + observations(line((2, 2), (3, 2), 5), instance=2)  # at the first junction
+           + observations(line((100, 80), (110, 80), 5), instance=3))  # 80 m away from everything
+    links = {link.track_id[1]: link for link in link_tracks(build_tracks(obs), roads)}
+    assert links[1].kind == "road" and links[1].target == road and 2.5 < links[1].distance_m < 3.5
+    assert links[2].kind == "intersection" and links[2].target in near_junction
+    assert 3 not in links
