@@ -69,5 +69,6 @@ def _postgres_column_types(conn: sa.Connection, table: str) -> dict[str, str]:
     if key not in _PG_TYPES:
         rows = conn.execute(sa.text("SELECT column_name, udt_name FROM information_schema.columns "
                                     "WHERE table_schema = current_schema() AND table_name = :t"), {"t": table}).all()
-        _PG_TYPES[key] = {r.column_name: r.udt_name for r in rows}
+        # json's binary wire format is its text: send our JSON strings as text, or psycopg would quote them again
+        _PG_TYPES[key] = {r.column_name: "text" if r.udt_name == "json" else r.udt_name for r in rows}
     return _PG_TYPES[key]

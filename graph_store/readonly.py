@@ -31,6 +31,33 @@ def run_readonly_query(url: str, sql: str, *, max_rows: int = 10_000, timeout_s:
         engine.dispose()
 
 
+def readonly_query(store, sql: str, *, max_rows: int = 10_000, timeout_s: float = 30.0) -> QueryResult:
+    """Read-only SQL through an open Store (e.g. inside the server process, which holds the DuckDB file).
+
+    PostgreSQL runs it in a READ ONLY transaction. An in-process DuckDB connection cannot be made read-only,
+    so only single SELECT-like statements are let through (DuckDB's own parser classifies them).
+    """
+    if store.dialect == "duckdb":
+        _require_select(sql)
+    with store.engine.connect() as conn:
+        return _run(conn, sql, max_rows, timeout_s, store.dialect)
+
+
+_READ_STATEMENTS = ("SELECT", "EXPLAIN")
+
+
+def _require_select(sql: str) -> None:
+    import duckdb
+
+    try:
+        statements = duckdb.extract_statements(sql)
+    except duckdb.Error as exc:
+        raise StoreError(f"query failed: {str(exc).splitlines()[0]}") from exc
+    kinds = [s.type.name for s in statements]
+    if len(kinds) != 1 or kinds[0] not in _READ_STATEMENTS:
+        raise StoreError(f"query refused: only one read-only statement (SELECT) is allowed here, got {kinds or 'none'}")
+
+
 def _run(conn: sa.Connection, sql: str, max_rows: int, timeout_s: float, dialect: str) -> QueryResult:
     timer = None
     if dialect == "postgresql":

@@ -97,3 +97,10 @@ def revision_at_time(conn: sa.Connection, t: float) -> int:
     """The newest graph revision created at or before ``t`` (0 when none)."""
     return conn.execute(sa.text("SELECT coalesce(max(revision), 0) FROM graph_revisions WHERE created_at <= :t"),
                         {"t": t}).scalar_one()
+
+
+def members_as_of(conn: sa.Connection, node_id: int, revision: int | None = None) -> set[int]:
+    """The observation ids making up ``node_id`` now, or as of a revision."""
+    rows = conn.execute(sa.text(f"SELECT obs_id FROM graph_node_observations m WHERE m.node_id = :n AND "
+                                f"{_as_of_clause('m', revision)}"), {"n": node_id, "rev": revision}).all()
+    return {r.obs_id for r in rows}

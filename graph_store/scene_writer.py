@@ -49,6 +49,7 @@ class GraphRevisionWriter:
         self._events: list[tuple[str, list[tuple[int, str]], dict]] = []
         self._new_edges: list[tuple[int, int, int, str, dict]] = []
         self._removed_edges: set[int] = set()
+        self._members: dict[int, set[int]] = {}  # node -> its full observation set from this revision on
         self._pools: dict[str, list[int]] = {}
 
     # -- verbs ---------------------------------------------------------------------------------
@@ -111,6 +112,11 @@ class GraphRevisionWriter:
                    for part in parts[1:]]
         self.record_event("split", [(node_id, "source"), *((n, "part") for n in new_ids)], details)
         return [node_id, *new_ids]
+
+    def set_members(self, node_id: int, obs_ids) -> None:
+        """The observations that make up ``node_id`` from this revision on (replaces the previous set)."""
+        self._current(node_id)
+        self._members[node_id] = {int(o) for o in obs_ids}
 
     def add_edge(self, source: int, target: int, kind: str, attributes: dict | None = None) -> int:
         for node_id in (source, target):
@@ -175,6 +181,7 @@ class GraphRevisionWriter:
         self._close_versions(sorted(self._closed))
         self._insert_versions()
         self._write_edges()
+        self._write_members()
         self._write_events(now)
         return rev
 
@@ -206,6 +213,28 @@ class GraphRevisionWriter:
             "edge_id": [e[0] for e in edges], "source": [e[1] for e in edges], "target": [e[2] for e in edges],
             "kind": [e[3] for e in edges], "valid_from": [self.revision] * len(edges),
             "attributes": [json.dumps(e[4]) for e in edges]})
+
+    def _write_members(self) -> None:
+        """Close memberships that end here (changed sets, deleted nodes), insert the new ones."""
+        changed = sorted(set(self._members) | self._deleted)
+        if not changed:
+            return
+        rows = self.conn.execute(sa.text(
+            "SELECT node_id, obs_id FROM graph_node_observations WHERE valid_to IS NULL AND node_id IN :ids")
+            .bindparams(sa.bindparam("ids", expanding=True)), {"ids": changed}).all()
+        stored: dict[int, set[int]] = {}
+        for row in rows:
+            stored.setdefault(row.node_id, set()).add(row.obs_id)
+        ending = [(n, o) for n in changed for o in stored.get(n, set()) - self._members.get(n, set())]
+        starting = [(n, o) for n, members in self._members.items() for o in sorted(members - stored.get(n, set()))]
+        for node_id in sorted({n for n, _ in ending}):
+            self.conn.execute(sa.text(
+                "UPDATE graph_node_observations SET valid_to = :r WHERE valid_to IS NULL AND node_id = :n "
+                "AND obs_id IN :obs").bindparams(sa.bindparam("obs", expanding=True)),
+                {"r": self.revision, "n": node_id, "obs": sorted(o for n, o in ending if n == node_id)})
+        bulk_insert(self.conn, "graph_node_observations", {
+            "node_id": [n for n, _ in starting], "obs_id": [o for _, o in starting],
+            "valid_from": [self.revision] * len(starting)})
 
     def _write_events(self, now: float) -> None:
         ids = backends.next_ids(self.conn, "graph_event_id_seq", len(self._events))

@@ -229,6 +229,10 @@ class Store:
         with self.read() as conn:
             return scene_reads.events_between(conn, since_revision, until_revision)
 
+    def node_members(self, node_id: int, revision: int | None = None) -> set[int]:
+        with self.read() as conn:
+            return scene_reads.members_as_of(conn, node_id, revision)
+
     def graph_revisions(self):
         with self.read() as conn:
             return scene_reads.revisions(conn)

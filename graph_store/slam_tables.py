@@ -1,0 +1,114 @@
+"""The SLAM worker's tables (migration 0002): consumed keyframes with descriptors, accepted loop edges.
+
+``commit_slam_batch`` writes a pose revision (same rows as ``Store.write_pose_revision``) together
+with the batch's slam rows in ONE transaction: a crash leaves either all of a batch or none of it.
+"""
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import sqlalchemy as sa
+
+from graph_store import backends
+from graph_store.bulk import bulk_insert
+from graph_store.columns import POSE_FIELDS, pose_columns, pose_from_row
+from graph_store.records import AgentTransformRecord, KeyframePoseRecord
+
+
+@dataclass(frozen=True)
+class SlamKeyframeRow:
+    arrival: int
+    node_key: int
+    agent_id: str
+    seq: int
+    descriptor: bytes
+
+
+@dataclass(frozen=True)
+class LoopEdgeRow:
+    edge_id: int
+    query_arrival: int
+    target_agent: str
+    target_seq: int
+    source_agent: str
+    source_seq: int
+    T_target_source: np.ndarray
+    kind: str
+    sc_distance: float | None
+    fitness: float
+    inlier_ratio: float
+    joined: bool
+
+
+def _insert_pose_revision(conn: sa.Connection, cause: str, agents: Sequence[AgentTransformRecord],
+                          keyframes: Sequence[KeyframePoseRecord], diagnostics: dict) -> int:
+    """Mirrors Store.write_pose_revision, inside the caller's transaction."""
+    revision = backends.next_ids(conn, "pose_revision_seq", 1)[0]
+    conn.execute(sa.text("INSERT INTO pose_revisions (revision, created_at, cause, diagnostics) VALUES (:r, :t, :c, :d)"),
+                 {"r": revision, "t": time.time(), "c": cause, "d": json.dumps(diagnostics)})
+    bulk_insert(conn, "pose_revision_agents", {
+        "revision": [revision] * len(agents), "agent_id": [a.agent_id for a in agents],
+        "map_id": [a.map_id for a in agents], **pose_columns("world_odom", [a.T_world_odom for a in agents])})
+    bulk_insert(conn, "keyframe_poses", {
+        "revision": [revision] * len(keyframes), "agent_id": [k.agent_id for k in keyframes],
+        "seq": [k.seq for k in keyframes], **pose_columns("world", [k.T_world_keyframe for k in keyframes])})
+    return revision
+
+
+def commit_slam_batch(store, cause: str, agents: Sequence[AgentTransformRecord],
+                      keyframes: Sequence[KeyframePoseRecord], diagnostics: dict,
+                      consumed: Sequence[SlamKeyframeRow], edges: Sequence[LoopEdgeRow]) -> int:
+    with store.write() as conn:
+        revision = _insert_pose_revision(conn, cause, agents, keyframes, diagnostics)
+        bulk_insert(conn, "slam_keyframes", {
+            "arrival": [r.arrival for r in consumed], "node_key": [r.node_key for r in consumed],
+            "agent_id": [r.agent_id for r in consumed], "seq": [r.seq for r in consumed],
+            "revision": [revision] * len(consumed), "descriptor": [r.descriptor for r in consumed]})
+        bulk_insert(conn, "slam_loop_edges", {
+            "edge_id": [e.edge_id for e in edges], "query_arrival": [e.query_arrival for e in edges],
+            "target_agent": [e.target_agent for e in edges], "target_seq": [e.target_seq for e in edges],
+            "source_agent": [e.source_agent for e in edges], "source_seq": [e.source_seq for e in edges],
+            **pose_columns("target_source", [e.T_target_source for e in edges]), "kind": [e.kind for e in edges],
+            "sc_distance": [None if e.sc_distance is None or math.isnan(e.sc_distance) else e.sc_distance
+                            for e in edges],
+            "fitness": [e.fitness for e in edges], "inlier_ratio": [e.inlier_ratio for e in edges],
+            "joined": [bool(e.joined) for e in edges], "revision": [revision] * len(edges)})
+    return revision
+
+
+def consumed_keyframes(store, limit: int | None = None) -> list[SlamKeyframeRow]:
+    """Every keyframe the worker has consumed, in arrival order."""
+    with store.read() as conn:
+        rows = conn.execute(sa.text("SELECT arrival, node_key, agent_id, seq, descriptor FROM slam_keyframes "
+                                    "ORDER BY arrival" + (f" LIMIT {int(limit)}" if limit else ""))).all()
+    return [SlamKeyframeRow(r.arrival, r.node_key, r.agent_id, r.seq, bytes(r.descriptor)) for r in rows]
+
+
+def last_consumed_arrival(store) -> int:
+    with store.read() as conn:
+        return int(conn.execute(sa.text("SELECT coalesce(max(arrival), 0) FROM slam_keyframes")).scalar_one())
+
+
+def loop_edges(store) -> list[LoopEdgeRow]:
+    with store.read() as conn:
+        rows = conn.execute(sa.text("SELECT * FROM slam_loop_edges ORDER BY edge_id")).all()
+    return [LoopEdgeRow(r.edge_id, r.query_arrival, r.target_agent, r.target_seq, r.source_agent, r.source_seq,
+                        pose_from_row(r, "target_source"), r.kind,
+                        None if r.sc_distance is None else float(r.sc_distance), r.fitness, r.inlier_ratio,
+                        bool(r.joined)) for r in rows]
+
+
+def latest_keyframe_poses(store) -> dict[tuple[str, int], np.ndarray]:
+    """Each keyframe's newest published T_world_keyframe (revisions store deltas)."""
+    cols = ", ".join(f"kp.world_{n}" for n in POSE_FIELDS)
+    with store.read() as conn:
+        rows = conn.execute(sa.text(
+            f"SELECT kp.agent_id, kp.seq, {cols} FROM keyframe_poses kp JOIN "
+            "(SELECT agent_id, seq, max(revision) AS revision FROM keyframe_poses GROUP BY agent_id, seq) newest "
+            "ON kp.agent_id = newest.agent_id AND kp.seq = newest.seq AND kp.revision = newest.revision")).all()
+    return {(r.agent_id, int(r.seq)): pose_from_row(r, "world") for r in rows}

@@ -1,0 +1,53 @@
+"""``urbansg slam`` (the worker) and ``urbansg export trajectories``; heavy imports stay inside commands."""
+from __future__ import annotations
+
+from typing import Optional
+
+import typer
+
+
+def _config(path: Optional[str]):
+    from slam.config import SlamConfig
+
+    if not path:
+        return SlamConfig()
+    from pathlib import Path
+
+    return SlamConfig.model_validate_json(Path(path).read_text())
+
+
+def register(app: typer.Typer) -> None:
+    export_app = typer.Typer(no_args_is_help=True, help="export results from the store")
+    app.add_typer(export_app, name="export")
+
+    @app.command("slam")
+    def slam_cmd(db: Optional[str] = typer.Option(None, help="store URL (default: URBANSG_DB)"),
+                 config: Optional[str] = typer.Option(None, help="SlamConfig as a JSON file (defaults otherwise)"),
+                 ) -> None:
+        """Run the collaborative SLAM worker until SIGTERM/SIGINT (restart-safe: it resumes from the store)."""
+        import logging
+        import signal
+        import threading
+
+        from slam.worker import run_worker
+        from urbansg.config import load_settings
+
+        logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+        stop = threading.Event()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, lambda *_: stop.set())
+        run_worker(load_settings(db=db), stop, _config(config))
+
+    @export_app.command("trajectories")
+    def export_trajectories_cmd(db: Optional[str] = typer.Option(None, help="store URL (default: URBANSG_DB)"),
+                                out: str = typer.Option(..., help="output folder"),
+                                config: Optional[str] = typer.Option(None, help="SlamConfig JSON (edge sigmas)")) -> None:
+        """Write each agent's optimised trajectory (TUM) and the pose graph (g2o, integer keys)."""
+        from graph_store import open_store
+        from slam.export import export_trajectories
+        from urbansg.config import load_settings
+
+        with open_store(load_settings(db=db).db, read_only=False) as store:
+            paths = export_trajectories(store, out, _config(config))
+        for name, path in paths.items():
+            typer.echo(f"{name}: {path}")

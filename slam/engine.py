@@ -1,0 +1,324 @@
+"""The SLAM worker's core, without I/O: keyframes in arrival order -> one pose graph over all agents.
+
+Deterministic: the same keyframes (and, on replay, the same accepted loop edges) in the same order
+give the same graph, which is what makes restarts safe (see slam/worker.py).
+"""
+from __future__ import annotations
+
+import time
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from lidar.registration import PreparedScan
+from slam import scancontext as sc
+from slam.candidates import ScanContextIndex, proximity_candidates
+from slam.config import SlamConfig
+from slam.maps import MapRegistry
+from slam.posegraph import PoseGraph
+from slam.verification import prepare_for_matching, verify_loop, yaw_matrix
+from urbansg.geometry import matrix_from_tq
+
+
+@dataclass(frozen=True)
+class LoopEdge:
+    """A verified loop: T_target_source maps the query (source) keyframe into the candidate (target)."""
+
+    query_arrival: int
+    target_agent: str
+    target_seq: int
+    source_agent: str
+    source_seq: int
+    T_target_source: np.ndarray
+    kind: str  # "scancontext" | "proximity"
+    sc_distance: float
+    fitness: float
+    inlier_ratio: float
+    joined: bool = False  # this edge joined two maps
+
+
+@dataclass
+class _Agent:
+    index: int
+    keys: list[int] = field(default_factory=list)
+    T_odom_last: np.ndarray | None = None
+    travel: float = 0.0
+    last_loop_travel: float = -np.inf
+
+
+@dataclass
+class Timings:
+    scancontext: float = 0.0
+    verification: float = 0.0
+    optimisation: float = 0.0
+
+    def as_ms(self) -> dict[str, float]:
+        return {k: round(v * 1e3, 3) for k, v in vars(self).items()}
+
+
+ScanLoader = Callable[[str, int], PreparedScan]
+
+
+class SlamEngine:
+    def __init__(self, config: SlamConfig = SlamConfig(), scan_loader: ScanLoader | None = None):
+        self.config = config
+        self.params = sc.ScanContextParams(config.sc_rings, config.sc_sectors, config.sc_max_radius,
+                                           config.sc_height_offset)
+        self.graph = PoseGraph(config)
+        self.maps = MapRegistry()
+        self.index = ScanContextIndex(self.params, config.ring_key_search)
+        self.nodes: list[tuple[str, int]] = []  # key -> (agent, seq)
+        self.key_of: dict[tuple[str, int], int] = {}
+        self.T_odom: list[np.ndarray] = []  # key -> T_odom_keyframe
+        self._travel = _Column((), np.float64)  # key -> agent's travelled distance (m)
+        self.agents: dict[str, _Agent] = {}
+        self._node_agent = _Column((), np.int64)
+        self._pos = _Column((3,), np.float64)
+        self._scans: OrderedDict[int, PreparedScan] = OrderedDict()
+        self._scan_loader = scan_loader
+        self.timings = Timings()
+        self.loop_edges: list[LoopEdge] = []
+        self.verifications = 0  # GICP verifications attempted (accepted ones are in loop_edges)
+        self.since_batch = 0
+
+    # -- public ----------------------------------------------------------------------------
+    def add_keyframe(self, agent_id: str, seq: int, arrival: int, T_odom_keyframe: np.ndarray, desc: np.ndarray,
+                     scan: PreparedScan | Callable[[], PreparedScan] | None = None,
+                     replay_edges: list[LoopEdge] | None = None) -> list[LoopEdge]:
+        """Add one keyframe; detect and verify loops (or, on replay, apply the given ones).
+
+        ``scan`` may be a callable: preparing a scan costs more than the rest of a keyframe, and only
+        keyframes that take part in a verification need it."""
+        key = len(self.nodes)
+        t0 = time.perf_counter()
+        self._add_node(agent_id, seq, key, np.asarray(T_odom_keyframe, dtype=np.float64))
+        self.graph.update()
+        self._set_position(key, self.graph.pose(key))
+        self.timings.optimisation += time.perf_counter() - t0
+        if scan is not None and not callable(scan):
+            self._cache_scan(key, scan)
+        if replay_edges is None:
+            edges = self._detect(agent_id, key, arrival, desc, scan)
+        else:
+            edges = list(replay_edges)
+            self.index.add(key, desc)
+        applied = [self._apply_edge(e) for e in edges]
+        self._maybe_batch()
+        return applied
+
+    def world_odom(self) -> dict[str, tuple[str, np.ndarray]]:
+        """Per agent: (map_id, T_world_odom) from its newest keyframe's estimate."""
+        out = {}
+        for agent_id, a in self.agents.items():
+            key = a.keys[-1]
+            T_world_odom = self.graph.pose(key) @ np.linalg.inv(self.T_odom[key])
+            out[agent_id] = (self.maps.map_of(agent_id), T_world_odom)
+        return out
+
+    def poses(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.graph.poses()
+
+    # -- graph building ----------------------------------------------------------------------
+    def _add_node(self, agent_id: str, seq: int, key: int, T_odom: np.ndarray) -> None:
+        agent = self.agents.get(agent_id)
+        if agent is None:
+            agent = self.agents[agent_id] = _Agent(len(self.agents))
+            first_agent = not self.nodes
+            self.maps.new_agent(agent_id, key)
+            T_world = self._anchor_pose() if first_agent else np.eye(4)  # a new map's frame is its first keyframe
+            self.graph.add_pose(key, T_world)
+            self.graph.add_prior(key, T_world)
+        else:
+            last = agent.keys[-1]
+            T_rel = np.linalg.inv(agent.T_odom_last) @ T_odom
+            agent.travel += float(np.linalg.norm(T_rel[:3, 3]))
+            self.graph.add_pose(key, self.graph.pose(last) @ T_rel)
+            self.graph.add_between("odometry", last, key, T_rel)
+        agent.keys.append(key)
+        agent.T_odom_last = T_odom
+        self.nodes.append((agent_id, seq))
+        self.key_of[(agent_id, seq)] = key
+        self.T_odom.append(T_odom)
+        self._travel.append(agent.travel)
+        self._node_agent.append(agent.index)
+        self._pos.append(np.zeros(3))
+
+    def _anchor_pose(self) -> np.ndarray:
+        a = self.config.anchor_pose
+        return np.eye(4) if a is None else matrix_from_tq(a[:3], a[3:7])
+
+    @property
+    def travel(self) -> np.ndarray:
+        return self._travel.view
+
+    @property
+    def _positions(self) -> np.ndarray:
+        return self._pos.view
+
+    def _set_position(self, key: int, T: np.ndarray) -> None:
+        self._positions[key] = T[:3, 3]
+
+    def _refresh_positions(self) -> None:
+        keys, T = self.graph.poses()
+        self._positions[keys] = T[:, :3, 3]
+
+    def _apply_edge(self, edge: LoopEdge) -> LoopEdge:
+        t0 = time.perf_counter()
+        target = self.key_of[(edge.target_agent, edge.target_seq)]
+        source = self.key_of[(edge.source_agent, edge.source_seq)]
+        map_t, map_s = self.maps.map_of(edge.target_agent), self.maps.map_of(edge.source_agent)
+        self.graph.add_between("loop", target, source, edge.T_target_source)
+        joined = map_t != map_s
+        if joined:
+            self._join(target, source, edge.T_target_source, map_t, map_s)
+        else:
+            self.graph.update(self.config.isam_extra_updates)
+        self._refresh_positions()
+        self.loop_edges.append(edge)
+        src = self.agents[edge.source_agent]
+        src.last_loop_travel = src.travel
+        self.timings.optimisation += time.perf_counter() - t0
+        return edge if edge.joined == joined else _with_joined(edge, joined)
+
+    def _join(self, target: int, source: int, T_t_s: np.ndarray, map_t: str, map_s: str) -> None:
+        survivor, absorbed = self.maps.join(map_t, map_s)
+        T_target, T_source = self.graph.pose(target), self.graph.pose(source)
+        if absorbed.map_id == map_s:  # absorbed frame -> survivor frame
+            D = T_target @ T_t_s @ np.linalg.inv(T_source)
+        else:
+            D = T_source @ np.linalg.inv(T_t_s) @ np.linalg.inv(T_target)
+        moved_agents = {self.agents[a].index for a in absorbed.agents}
+        keys, T = self.graph.poses()
+        mask = np.isin(self._node_agent.view[keys], list(moved_agents))
+        initial = {int(k): D @ T[i] for i, k in zip(np.flatnonzero(mask), keys[mask])}
+        self.graph.drop_prior(absorbed.anchor_key)
+        self.graph.rebuild(initial)
+        self.since_batch = 0
+
+    def _maybe_batch(self) -> None:
+        self.since_batch += 1
+        if self.config.batch_every and self.since_batch >= self.config.batch_every:
+            t0 = time.perf_counter()
+            self.graph.rebuild()
+            self._refresh_positions()
+            self.since_batch = 0
+            self.timings.optimisation += time.perf_counter() - t0
+
+    # -- loop detection ----------------------------------------------------------------------
+    def _detect(self, agent_id: str, key: int, arrival: int, desc: np.ndarray,
+                scan: PreparedScan | None) -> list[LoopEdge]:
+        cfg = self.config
+        agent = self.agents[agent_id]
+        t0 = time.perf_counter()
+        excluded = set(agent.keys[-(cfg.sc_exclude_recent + 1):])
+        found = self.index.query(desc, cfg.sc_candidates, excluded)
+        self.index.add(key, desc)
+        self.timings.scancontext += time.perf_counter() - t0
+        if agent.travel - agent.last_loop_travel < cfg.loop_min_spacing:
+            return []
+        for cand in found:
+            if cand.distance > cfg.sc_threshold:
+                break
+            if self._plausible(key, cand.key):
+                T_init = yaw_matrix(sc.yaw_of_shift(cand.shift, self.params))
+                edge = self._verify(arrival, cand.key, key, T_init, "scancontext", cand.distance, scan)
+                if edge is not None:
+                    return [edge]
+                break  # one verification per keyframe and kind bounds the worker's cost
+        return self._proximity(agent_id, key, arrival, scan)
+
+    def _plausible(self, key: int, cand: int) -> bool:
+        """Own-trajectory candidates need travel between them; same-map ones must be near the estimate."""
+        (agent, _), (cand_agent, _) = self.nodes[key], self.nodes[cand]
+        if agent == cand_agent and self.travel[key] - self.travel[cand] < self.config.sc_min_travel_same_agent:
+            return False
+        if self.maps.map_of(agent) == self.maps.map_of(cand_agent):
+            return bool(np.linalg.norm(self._positions[key] - self._positions[cand]) <= self.config.sc_same_map_max_dist)
+        return True
+
+    def _proximity(self, agent_id: str, key: int, arrival: int, scan: PreparedScan | None) -> list[LoopEdge]:
+        cfg = self.config
+        members = [self.agents[a].index for a in self.maps.agents_in(self.maps.map_of(agent_id))]
+        agent_idx = self.agents[agent_id].index
+        keys = np.arange(key)
+        eligible = np.isin(self._node_agent.view[:key], members)
+        own = self._node_agent.view[:key] == agent_idx
+        eligible &= ~own | (self.travel[key] - self.travel[:key] >= cfg.prox_min_travel)
+        near = proximity_candidates(self._positions[key], self._positions[:key][eligible], keys[eligible],
+                                    cfg.prox_radius)
+        if not near:
+            return []
+        cand = near[0]
+        T_init = np.linalg.inv(self.graph.pose(cand)) @ self.graph.pose(key)
+        edge = self._verify(arrival, cand, key, T_init, "proximity", float("nan"), scan)
+        return [] if edge is None else [edge]
+
+    def _verify(self, arrival: int, target: int, source: int, T_init: np.ndarray, kind: str, sc_distance: float,
+                scan: PreparedScan | None) -> LoopEdge | None:
+        t0 = time.perf_counter()
+        self.verifications += 1
+        try:
+            target_scan = self._scan(target)
+            if callable(scan) and source not in self._scans:
+                self._cache_scan(source, scan())
+            source_scan = self._scan(source)
+            verdict = verify_loop(target_scan, source_scan, T_init, self.config)
+        finally:
+            self.timings.verification += time.perf_counter() - t0
+        if not verdict.accepted:
+            return None
+        (ta, ts), (sa, ss) = self.nodes[target], self.nodes[source]
+        return LoopEdge(arrival, ta, ts, sa, ss, verdict.T_target_source, kind, sc_distance, verdict.fitness,
+                        verdict.inlier_ratio)
+
+    # -- scans -------------------------------------------------------------------------------
+    def _cache_scan(self, key: int, scan: PreparedScan) -> None:
+        self._scans[key] = scan
+        self._scans.move_to_end(key)
+        while len(self._scans) > self.config.scan_cache_size:
+            self._scans.popitem(last=False)
+
+    def _scan(self, key: int) -> PreparedScan:
+        if key in self._scans:
+            self._scans.move_to_end(key)
+            return self._scans[key]
+        if self._scan_loader is None:
+            raise KeyError(f"scan of node {key} is not cached and no loader was given")
+        scan = self._scan_loader(*self.nodes[key])
+        self._cache_scan(key, scan)
+        return scan
+
+    def prepare(self, points: np.ndarray, labels: np.ndarray | None) -> PreparedScan:
+        return prepare_for_matching(points, labels, self.config)
+
+    def describe(self, points: np.ndarray, labels: np.ndarray | None) -> np.ndarray:
+        from slam.verification import static_points
+
+        kept = static_points(points, labels) if self.config.drop_dynamic else points
+        return sc.descriptor(kept, self.params)
+
+
+class _Column:
+    """An append-only numpy column with amortised O(1) appends (views stay cheap at 50k rows)."""
+
+    def __init__(self, shape: tuple[int, ...], dtype):
+        self._data = np.zeros((1024, *shape), dtype=dtype)
+        self._n = 0
+
+    def append(self, value) -> None:
+        if self._n == len(self._data):
+            self._data = np.concatenate([self._data, np.zeros_like(self._data)])
+        self._data[self._n] = value
+        self._n += 1
+
+    @property
+    def view(self) -> np.ndarray:
+        return self._data[: self._n]
+
+
+def _with_joined(edge: LoopEdge, joined: bool) -> LoopEdge:
+    from dataclasses import replace
+
+    return replace(edge, joined=joined)

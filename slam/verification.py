@@ -1,0 +1,73 @@
+"""Loop verification by small_gicp GICP (lidar/registration.py), and removal of dynamic points.
+
+Two stages: a coarse alignment with a wide correspondence gate (the Scan Context yaw only gives the
+rotation), then a fine one whose inlier ratio says how much of the scans really overlap.
+Acceptance needs all of: converged, fitness (mean squared residual within the gate) small enough,
+enough inliers, and a plausible offset for "the same place".
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from lidar.registration import PreparedScan, RegistrationConfig, prepare_scan, register
+from slam.config import SlamConfig
+
+# SemanticKITTI classes treated as dynamic: car, person, bicyclist, and every moving-* class.
+DYNAMIC_CLASSES = (10, 30, 31)
+MOVING_CLASS_MIN = 252
+
+
+@dataclass(frozen=True)
+class LoopVerdict:
+    accepted: bool
+    T_target_source: np.ndarray  # 4x4 float64, fine-stage result
+    fitness: float
+    inlier_ratio: float
+    converged: bool
+    reason: str  # "ok" or which criterion failed
+
+
+def static_points(points: np.ndarray, labels: np.ndarray | None) -> np.ndarray:
+    """Points without the dynamic classes (all points when the agent sent no labels)."""
+    if labels is None or len(labels) != len(points):
+        return points
+    semantic = np.asarray(labels, dtype=np.uint32) & 0xFFFF
+    dynamic = np.isin(semantic, DYNAMIC_CLASSES) | (semantic >= MOVING_CLASS_MIN)
+    return points[~dynamic]
+
+
+def prepare_for_matching(points: np.ndarray, labels: np.ndarray | None, config: SlamConfig) -> PreparedScan:
+    kept = static_points(points, labels) if config.drop_dynamic else points
+    return prepare_scan(kept, RegistrationConfig(voxel_size=config.scan_voxel, num_threads=config.prepare_threads))
+
+
+def yaw_matrix(yaw: float) -> np.ndarray:
+    T = np.eye(4)
+    c, s = np.cos(yaw), np.sin(yaw)
+    T[:2, :2] = [[c, -s], [s, c]]
+    return T
+
+
+def verify_loop(target: PreparedScan, source: PreparedScan, T_target_source_init: np.ndarray,
+                config: SlamConfig = SlamConfig()) -> LoopVerdict:
+    base = RegistrationConfig(voxel_size=config.scan_voxel, num_threads=config.verify_threads,
+                              max_iterations=config.verify_max_iterations)
+    coarse = register(target, source, T_target_source_init,
+                      replace(base, max_correspondence_distance=config.verify_coarse_corr), config.verify_fitness_gate)
+    fine = register(target, source, coarse.T_target_source,
+                    replace(base, max_correspondence_distance=config.verify_fine_corr), config.verify_fitness_gate)
+    T = fine.T_target_source
+    offset = float(np.linalg.norm(T[:3, 3]))
+    if not (coarse.converged and fine.converged):
+        reason = "not converged"
+    elif not fine.fitness <= config.verify_max_fitness:
+        reason = f"fitness {fine.fitness:.3f} > {config.verify_max_fitness}"
+    elif fine.inlier_ratio < config.verify_min_inlier_ratio:
+        reason = f"inlier ratio {fine.inlier_ratio:.2f} < {config.verify_min_inlier_ratio}"
+    elif offset > config.verify_max_translation:
+        reason = f"offset {offset:.1f} m > {config.verify_max_translation} m"
+    else:
+        reason = "ok"
+    return LoopVerdict(reason == "ok", T, fine.fitness, fine.inlier_ratio, fine.converged, reason)

@@ -1,0 +1,41 @@
+"""Helpers of the SLAM tests (not a test module)."""
+from __future__ import annotations
+
+import numpy as np
+
+from slam.config import SlamConfig
+from slam.engine import SlamEngine
+from slam.metrics import ate_rmse
+
+
+SUBSET = 120  # keyframes of the store and restart tests (the first map join happens within them)
+
+
+def labels_of(record):
+    return None if record.scan_labels is None else np.frombuffer(record.scan_labels, dtype="<u4")
+
+
+def run_engine(sim, config: SlamConfig = SlamConfig(), engine_cls=SlamEngine, records=None):
+    engine = engine_cls(config)
+    for arrival, r in enumerate(records or sim.records, start=1):
+        pts, lab = r.points(), labels_of(r)
+        engine.add_keyframe(r.agent_id, r.seq, arrival, r.T_odom_keyframe, engine.describe(pts, lab),
+                            engine.prepare(pts, lab))
+    return engine
+
+
+def edge_error(sim, edge) -> tuple[float, float]:
+    """(translation m, rotation deg) error of a loop edge against ground truth."""
+    T_gt = np.linalg.inv(sim.gt_T_world_keyframe[(edge.target_agent, edge.target_seq)]) @ \
+        sim.gt_T_world_keyframe[(edge.source_agent, edge.source_seq)]
+    E = np.linalg.inv(T_gt) @ edge.T_target_source
+    angle = np.degrees(np.arccos(np.clip((np.trace(E[:3, :3]) - 1) / 2, -1, 1)))
+    return float(np.linalg.norm(E[:3, 3])), float(angle)
+
+
+def engine_ate(sim, engine, agents=None) -> float:
+    keys, T = engine.poses()
+    chosen = [i for i, k in enumerate(keys) if agents is None or engine.nodes[k][0] in agents]
+    est = T[chosen][:, :3, 3]
+    gt = np.array([sim.gt_T_world_keyframe[engine.nodes[keys[i]]][:3, 3] for i in chosen])
+    return ate_rmse(est, gt)

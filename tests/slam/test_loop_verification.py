@@ -1,0 +1,73 @@
+"""Loop verification on simulated scans: the same place is accepted with the true transform, wrong places are not."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from slam import scancontext as sc
+from slam.config import SlamConfig
+from slam.verification import prepare_for_matching, static_points, verify_loop, yaw_matrix
+from slam_testkit import labels_of
+
+
+def _by_key(sim):
+    return {(r.agent_id, r.seq): r for r in sim.records}
+
+
+def _verify(sim, a, b, config=SlamConfig()):
+    recs = _by_key(sim)
+    ra, rb = recs[a], recs[b]
+    pa, pb = ra.points(), rb.points()
+    _, shift = sc.best_shift(sc.spectral(sc.descriptor(static_points(pb, labels_of(rb)))),
+                             [sc.spectral(sc.descriptor(static_points(pa, labels_of(ra))))])
+    T_init = yaw_matrix(sc.yaw_of_shift(int(shift[0])))
+    return verify_loop(prepare_for_matching(pa, labels_of(ra), config),
+                       prepare_for_matching(pb, labels_of(rb), config), T_init, config)
+
+
+def _pairs(sim, lo, hi, other_agent=True):
+    gt = sim.gt_T_world_keyframe
+    keys = sorted(gt)
+    out = []
+    for a in keys:
+        for b in keys:
+            if (a[0] != b[0]) == other_agent and lo <= np.linalg.norm(gt[a][:3, 3] - gt[b][:3, 3]) < hi:
+                out.append((a, b))
+    return out
+
+
+def test_the_same_place_seen_by_two_agents_is_accepted_with_the_true_transform(sim_keyframes):
+    a, b = _pairs(sim_keyframes, 0.0, 1.5)[0]
+    verdict = _verify(sim_keyframes, a, b)
+    assert verdict.accepted, verdict.reason
+    T_true = np.linalg.inv(sim_keyframes.gt_T_world_keyframe[a]) @ sim_keyframes.gt_T_world_keyframe[b]
+    E = np.linalg.inv(T_true) @ verdict.T_target_source
+    assert np.linalg.norm(E[:3, 3]) < 0.2
+    assert np.degrees(np.arccos(np.clip((np.trace(E[:3, :3]) - 1) / 2, -1, 1))) < 1.0
+
+
+def test_wrong_places_are_rejected(sim_keyframes):
+    rng = np.random.default_rng(0)
+    far = _pairs(sim_keyframes, 60.0, 1e9)
+    chosen = [far[i] for i in rng.choice(len(far), 12, replace=False)]
+    verdicts = [_verify(sim_keyframes, a, b) for a, b in chosen]
+    assert not [v for v in verdicts if v.accepted]
+    assert {v.reason.split()[0] for v in verdicts} <= {"fitness", "inlier", "offset", "not"}
+
+
+def test_a_lax_configuration_would_accept_a_wrong_place(sim_keyframes):
+    """The criteria matter: with no inlier or offset criterion some wrong place gets through."""
+    lax = SlamConfig(verify_min_inlier_ratio=0.0, verify_max_translation=1e9, verify_max_fitness=10.0)
+    rng = np.random.default_rng(1)
+    far = _pairs(sim_keyframes, 60.0, 1e9)
+    chosen = [far[i] for i in rng.choice(len(far), 6, replace=False)]
+    assert any(_verify(sim_keyframes, a, b, lax).accepted for a, b in chosen)
+
+
+def test_dynamic_classes_are_dropped_before_matching():
+    pts = np.arange(24, dtype=np.float32).reshape(6, 4)
+    classes = np.array([10, 30, 31, 252, 40, 50], dtype=np.uint32)
+    labels = classes | (np.arange(6, dtype=np.uint32) + 7) << 16  # instance ids in the upper bits
+    kept = static_points(pts, labels)
+    np.testing.assert_array_equal(kept, pts[4:])
+    assert static_points(pts, None) is pts
