@@ -15,6 +15,7 @@ from graph_store.migrate import upgrade_to_head
 from graph_store.store import Store
 from ingest.auth import AuthInterceptor, Authenticator, TokenRegistry, is_loopback as _is_loopback, require_safe_binding
 from ingest.servicers import IngestCore, IngestServicer, TransformsServicer
+from ingest.workers import slam_worker
 from ingest.writer import IngestWriter
 from urbansg.config import Settings
 from urbansg.errors import UrbansgError
@@ -65,12 +66,15 @@ class IngestServer:
         health_pb2_grpc.add_HealthServicer_to_server(self.health, self.server)
         reflection.enable_server_reflection((*SERVICE_NAMES, health.SERVICE_NAME, reflection.SERVICE_NAME), self.server)
         self.port = _bind(self.server, settings)
+        self.workers = [slam_worker(store, self.stopping)] if settings.slam else []
         if self.port == 0:
             raise UrbansgError(f"cannot listen on {settings.listen} (address in use or invalid)")
 
     def start(self) -> "IngestServer":
         self.writer.start()
         self.server.start()
+        for worker in self.workers:
+            worker.start()
         for name in ("", *SERVICE_NAMES):
             self.health.set(name, health_pb2.HealthCheckResponse.SERVING)
         log.info("urbansg serving on port %d (%s)", self.port, self.store.url)
@@ -81,6 +85,8 @@ class IngestServer:
         self.health.enter_graceful_shutdown()
         self.stopping.set()
         self.server.stop(grace_s).wait()
+        for worker in self.workers:
+            worker.stop()
         self.writer.stop()
         self.store.close()
 

@@ -36,6 +36,6 @@ TOKENS = {"a1": "tok-a1", "a2": "tok-a2", "a3": "tok-a3"}
 READER_TOKEN = "tok-reader"
 
 
-def make_settings(db_url: str, **ingest) -> Settings:
+def make_settings(db_url: str, slam: bool = False, **ingest) -> Settings:
     inline = ",".join(f"{agent}={token}" for agent, token in TOKENS.items()) + f",*analyst={READER_TOKEN}"
-    return Settings(db=db_url, listen="127.0.0.1:0", tokens=inline, ingest=IngestSettings(**ingest))
+    return Settings(db=db_url, listen="127.0.0.1:0", tokens=inline, slam=slam, ingest=IngestSettings(**ingest))

@@ -46,6 +46,7 @@ def serve_cmd(
     tokens_file: Optional[str] = typer.Option(None, help="bearer-token file (JSON)"),
     insecure: bool = typer.Option(False, help="development only: no authentication (loopback only)"),
     upgrade: bool = typer.Option(False, help="upgrade the schema to head before serving"),
+    slam: Optional[bool] = typer.Option(None, "--slam/--no-slam", help="also run the SLAM worker (default: URBANSG_SLAM, on)"),
     tls_cert: Optional[str] = typer.Option(None, help="PEM certificate chain (serve TLS)"),
     tls_key: Optional[str] = typer.Option(None, help="PEM private key"),
 ) -> None:
@@ -53,7 +54,7 @@ def serve_cmd(
     from ingest.server import run_server
 
     settings = load_settings(db=db, listen=listen, tokens_file=tokens_file, insecure=insecure or None,
-                             tls_cert=tls_cert, tls_key=tls_key)
+                             tls_cert=tls_cert, tls_key=tls_key, slam=slam)
     run_server(settings, upgrade=upgrade)
 
 
@@ -90,7 +91,7 @@ def _register_optional_commands() -> None:
     import importlib
     import importlib.util
 
-    for module in ("sim.cli", "agent.cli", "slam.cli"):
+    for module in ("sim.cli", "agent.cli", "slam.cli", "scenegraph.cli"):
         if importlib.util.find_spec(module.split(".")[0]) and importlib.util.find_spec(module):
             importlib.import_module(module).register(app)
 

@@ -45,6 +45,7 @@ class Settings(BaseSettings):
     insecure: bool = Field(False, description="development only: no authentication; refused on non-loopback addresses")
     tls_cert: Path | None = Field(None, description="PEM certificate chain: serve TLS instead of plaintext")
     tls_key: Path | None = Field(None, description="PEM private key for tls_cert")
+    slam: bool = Field(True, description="`urbansg serve` also runs the SLAM worker (a thread on DuckDB, a process on PostgreSQL)")
     data: Path | None = Field(None, description="folder of the shared real data (KITTI, OSM) for tests and demos")
     ingest: IngestSettings = IngestSettings()
     query: QuerySettings = QuerySettings()
