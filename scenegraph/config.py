@@ -48,8 +48,18 @@ class EvalParams:
 
 
 @dataclass(frozen=True)
+class BuilderParams:
+    move_threshold_m: float = 0.05  # a keyframe whose pose moves less (translation) keeps its applied pose
+    move_threshold_rad: float = 0.002  # ... and less in rotation (0.002 rad = 6 cm at 30 m range)
+    observation_batch: int = 50_000  # observations read per graph revision
+    default_box_m: float = 0.5  # side of the box given to a static observation that carries none
+    poll_s: float = 1.0  # idle wait of the builder process
+
+
+@dataclass(frozen=True)
 class SceneGraphConfig:
     roads: RoadParams = field(default_factory=RoadParams)
     fusion: FusionParams = field(default_factory=FusionParams)
     tracks: TrackParams = field(default_factory=TrackParams)
     evaluation: EvalParams = field(default_factory=EvalParams)
+    builder: BuilderParams = field(default_factory=BuilderParams)
