@@ -74,7 +74,7 @@ def run_case(db_url: str, mode: str, n: int, n_points: int, rate: float = 0.0) -
     port = free_port()
     env = {**os.environ, "URBANSG_TOKENS": ",".join(f"{a}={t}" for a, t in tokens.items())}
     server = subprocess.Popen([sys.executable, "-m", "urbansg.cli", "serve", "--db", db_url, "--listen",
-                               f"127.0.0.1:{port}", "--no-slam"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                               f"127.0.0.1:{port}", "--no-slam", "--no-scenegraph"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         wait_healthy(f"127.0.0.1:{port}", server)
         ctx = mp.get_context("spawn")

@@ -15,7 +15,7 @@ from graph_store.migrate import upgrade_to_head
 from graph_store.store import Store
 from ingest.auth import AuthInterceptor, Authenticator, TokenRegistry, is_loopback as _is_loopback, require_safe_binding
 from ingest.servicers import IngestCore, IngestServicer, TransformsServicer
-from ingest.workers import slam_worker
+from ingest.workers import scene_graph_builder, slam_worker
 from ingest.writer import IngestWriter
 from urbansg.config import Settings
 from urbansg.errors import UrbansgError
@@ -66,7 +66,8 @@ class IngestServer:
         health_pb2_grpc.add_HealthServicer_to_server(self.health, self.server)
         reflection.enable_server_reflection((*SERVICE_NAMES, health.SERVICE_NAME, reflection.SERVICE_NAME), self.server)
         self.port = _bind(self.server, settings)
-        self.workers = [slam_worker(store, self.stopping)] if settings.slam else []
+        self.workers = [make(store, self.stopping) for enabled, make in
+                        ((settings.slam, slam_worker), (settings.scenegraph, scene_graph_builder)) if enabled]
         if self.port == 0:
             raise UrbansgError(f"cannot listen on {settings.listen} (address in use or invalid)")
 

@@ -1,4 +1,4 @@
-"""Background workers that `urbansg serve` hosts next to the gRPC services (the SLAM worker for now).
+"""Background workers that `urbansg serve` hosts next to the gRPC services: the SLAM worker, the scene-graph builder.
 
 DuckDB allows one writing process, so on DuckDB a worker runs as a thread of the server process, on the
 server's own Store (it then shares the GIL with ingest: GTSAM and small_gicp hold it while they run).
@@ -68,3 +68,12 @@ def slam_worker(store: Store, stopping: threading.Event) -> HostedWorker:
         return SlamWorker(shared_store).run
 
     return HostedWorker("slam", store, stopping, ["slam"], make_runner)
+
+
+def scene_graph_builder(store: Store, stopping: threading.Event) -> HostedWorker:
+    def make_runner(shared_store: Store):
+        from scenegraph.builder import run_builder_on
+
+        return lambda stop: run_builder_on(shared_store, stop)
+
+    return HostedWorker("scenegraph", store, stopping, ["scenegraph"], make_runner)

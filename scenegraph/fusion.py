@@ -163,9 +163,13 @@ class FusionState:
             candidates = set().union(*(self._grid[c] for c in cells))
             for c in cells:
                 self._grid[c].add(o)
+            gx, gy, gr = g.center[0], g.center[1], g.xy_radius()
             for other in candidates:
+                h = self._world[other]
+                if math.hypot(h.center[0] - gx, h.center[1] - gy) > gr + h.xy_radius():
+                    continue  # footprints' circumscribed circles are apart: no overlap (exact, and cheap)
                 stats.overlap_tests += 1
-                if overlap_ratio(g, self._world[other]) >= self.params.overlap_threshold:
+                if overlap_ratio(g, h) >= self.params.overlap_threshold:
                     self._adj[o].add(other)
                     self._adj[other].add(o)
                     touched.add(other)

@@ -37,5 +37,6 @@ READER_TOKEN = "tok-reader"
 
 
 def make_settings(db_url: str, slam: bool = False, **ingest) -> Settings:
+    """Test servers host the SLAM worker and the scene-graph builder only when ``slam`` is set."""
     inline = ",".join(f"{agent}={token}" for agent, token in TOKENS.items()) + f",*analyst={READER_TOKEN}"
-    return Settings(db=db_url, listen="127.0.0.1:0", tokens=inline, slam=slam, ingest=IngestSettings(**ingest))
+    return Settings(db=db_url, listen="127.0.0.1:0", tokens=inline, slam=slam, scenegraph=slam, ingest=IngestSettings(**ingest))

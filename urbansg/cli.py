@@ -47,6 +47,8 @@ def serve_cmd(
     insecure: bool = typer.Option(False, help="development only: no authentication (loopback only)"),
     upgrade: bool = typer.Option(False, help="upgrade the schema to head before serving"),
     slam: Optional[bool] = typer.Option(None, "--slam/--no-slam", help="also run the SLAM worker (default: URBANSG_SLAM, on)"),
+    scenegraph: Optional[bool] = typer.Option(None, "--scenegraph/--no-scenegraph",
+                                              help="also run the scene-graph builder (default: URBANSG_SCENEGRAPH, on)"),
     tls_cert: Optional[str] = typer.Option(None, help="PEM certificate chain (serve TLS)"),
     tls_key: Optional[str] = typer.Option(None, help="PEM private key"),
 ) -> None:
@@ -54,7 +56,7 @@ def serve_cmd(
     from ingest.server import run_server
 
     settings = load_settings(db=db, listen=listen, tokens_file=tokens_file, insecure=insecure or None,
-                             tls_cert=tls_cert, tls_key=tls_key, slam=slam)
+                             tls_cert=tls_cert, tls_key=tls_key, slam=slam, scenegraph=scenegraph)
     run_server(settings, upgrade=upgrade)
 
 

@@ -46,6 +46,7 @@ class Settings(BaseSettings):
     tls_cert: Path | None = Field(None, description="PEM certificate chain: serve TLS instead of plaintext")
     tls_key: Path | None = Field(None, description="PEM private key for tls_cert")
     slam: bool = Field(True, description="`urbansg serve` also runs the SLAM worker (a thread on DuckDB, a process on PostgreSQL)")
+    scenegraph: bool = Field(True, description="`urbansg serve` also runs the scene-graph builder (thread on DuckDB, process on PostgreSQL)")
     data: Path | None = Field(None, description="folder of the shared real data (KITTI, OSM) for tests and demos")
     ingest: IngestSettings = IngestSettings()
     query: QuerySettings = QuerySettings()

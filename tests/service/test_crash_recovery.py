@@ -22,7 +22,7 @@ pytestmark = pytest.mark.slow
 def start_server_process(db_url: str, port: int) -> subprocess.Popen:
     env = {**os.environ, "URBANSG_TOKENS": ",".join(f"{a}={t}" for a, t in TOKENS.items())}
     process = subprocess.Popen([sys.executable, "-m", "urbansg.cli", "serve", "--db", db_url,
-                                "--listen", f"127.0.0.1:{port}", "--no-slam"], env=env,
+                                "--listen", f"127.0.0.1:{port}", "--no-slam", "--no-scenegraph"], env=env,
                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     wait_healthy(f"127.0.0.1:{port}", process)
     return process

@@ -1,4 +1,5 @@
-"""`urbansg serve` hosts the SLAM worker: keyframes streamed in come back as pose-graph revisions."""
+"""`urbansg serve` hosts the SLAM worker and the scene-graph builder: keyframes streamed in come back as
+pose-graph revisions, and observations become scene-graph objects."""
 from __future__ import annotations
 
 import time
@@ -7,7 +8,7 @@ import numpy as np
 import pytest
 
 from helpers import READER_TOKEN, TOKENS
-from ingest.client import AgentClient, channel_for
+from ingest.client import AgentClient, channel_for, static_observation
 from urbansg.demo import synthetic_keyframe
 from urbansg.v1 import transforms_pb2, transforms_pb2_grpc
 
@@ -24,6 +25,9 @@ def test_streamed_keyframes_are_published_as_revisions(start_server, backend, re
             T = np.eye(4)
             T[0, 3] = 2.0 * seq  # drives 2 m forward per keyframe past the same street
             client.send_keyframe(seq, time.time(), T, synthetic_keyframe(rng, 8000))
+            # the same traffic light, seen from each keyframe (its position in the keyframe frame moves back)
+            client.send_observations(seq, 0, static=[static_observation("traffic signal", 0.9, (10.0 - 2.0 * seq, 7, 3),
+                                                                        (0.5, 0.5, 1.2))])
         assert client.flush(30)
     transforms = transforms_pb2_grpc.TransformsServiceStub(channel_for(address, READER_TOKEN))
     published: set[int] = set()
@@ -38,3 +42,10 @@ def test_streamed_keyframes_are_published_as_revisions(start_server, backend, re
     latest = srv.store.latest_pose_revision(["a1"])
     T_world_odom = latest.agents[0].T_world_odom
     np.testing.assert_allclose(T_world_odom, np.eye(4), atol=1e-6)  # the first agent's frame is the world frame
+
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and not srv.store.nodes_as_of(layer="static"):
+        time.sleep(0.5)
+    objects = srv.store.nodes_as_of(layer="static")
+    assert [(o.kind, len(srv.store.node_members(o.node_id))) for o in objects] == [("traffic light", 4)]
+    np.testing.assert_allclose(objects[0].position, (10.0, 7.0, 3.0), atol=0.5)

@@ -1,0 +1,186 @@
+"""What the scene-graph builder reads from the store, and its progress marker (plain SQL, both backends).
+
+Observations and pose revisions are read in id order. That is complete because each has a single
+writer whose transactions are serialised (ingest for observations, the SLAM worker for pose
+revisions), so ids commit in the order they were drawn. The progress row is written inside the
+builder's graph-revision transaction (``writer.conn``), so graph and progress never disagree.
+"""
+from __future__ import annotations
+
+import json
+from collections import defaultdict
+from dataclasses import dataclass
+
+import numpy as np
+import sqlalchemy as sa
+
+from graph_store.columns import POSE_FIELDS, pose_from_row
+from graph_store.records import Box3
+
+_OBS_COLUMNS = ("obs_id, agent_id, keyframe_seq, kind, label, score, camera_id, track_instance_id, obs_stamp, "
+                "x, y, z, box_cx, box_cy, box_cz, box_sx, box_sy, box_sz, box_qw, box_qx, box_qy, box_qz")
+_WORLD = ", ".join(f"p.world_{n}" for n in POSE_FIELDS)
+
+
+@dataclass(frozen=True)
+class ObservationRow:
+    obs_id: int
+    keyframe: tuple[str, int]  # (agent_id, seq)
+    kind: str  # static | dynamic
+    label: str  # as the detector wrote it
+    score: float
+    camera_id: str
+    track_instance_id: int | None
+    stamp: float | None
+    position: tuple[float, float, float]  # keyframe frame
+    box: Box3 | None  # keyframe frame
+
+
+@dataclass(frozen=True)
+class BuilderProgress:
+    pose_revision: int  # every pose revision up to this one is reflected in the graph
+    last_obs_id: int  # every observation up to this id has been read (placed, or waiting for a pose)
+    graph_revision: int
+
+
+def _obs(r) -> ObservationRow:
+    box = None if r.box_cx is None else Box3((r.box_cx, r.box_cy, r.box_cz), (r.box_sx, r.box_sy, r.box_sz),
+                                             (r.box_qw, r.box_qx, r.box_qy, r.box_qz))
+    return ObservationRow(int(r.obs_id), (r.agent_id, int(r.keyframe_seq)), r.kind, r.label, float(r.score),
+                          r.camera_id or "", None if r.track_instance_id is None else int(r.track_instance_id),
+                          r.obs_stamp, (r.x, r.y, r.z), box)
+
+
+def observations_after(conn: sa.Connection, after_obs_id: int, limit: int | None = None,
+                       until_obs_id: int | None = None, kind: str | None = None) -> list[ObservationRow]:
+    """Observations with ``after_obs_id < obs_id [<= until_obs_id]`` in id order."""
+    where = "obs_id > :after" + ("" if until_obs_id is None else " AND obs_id <= :until")
+    where += "" if kind is None else " AND kind = :kind"
+    tail = "" if limit is None else " LIMIT :limit"
+    rows = conn.execute(sa.text(f"SELECT {_OBS_COLUMNS} FROM observations WHERE {where} ORDER BY obs_id{tail}"),
+                        {"after": after_obs_id, "until": until_obs_id, "kind": kind, "limit": limit}).all()
+    return [_obs(r) for r in rows]
+
+
+def dynamic_observations_of(conn: sa.Connection, keys, until_obs_id: int) -> list[ObservationRow]:
+    """Dynamic observations of the track keys (agent, tracker instance, camera) read so far."""
+    keys = set(keys)
+    if not keys:
+        return []
+    rows = conn.execute(sa.text(
+        f"SELECT {_OBS_COLUMNS} FROM observations WHERE kind = 'dynamic' AND obs_id <= :until "
+        "AND agent_id IN :agents AND track_instance_id IN :instances ORDER BY obs_id").bindparams(
+        sa.bindparam("agents", expanding=True), sa.bindparam("instances", expanding=True)),
+        {"until": until_obs_id, "agents": sorted({k[0] for k in keys}), "instances": sorted({k[1] for k in keys})}).all()
+    out = [_obs(r) for r in rows]
+    return [o for o in out if (o.keyframe[0], o.track_instance_id, o.camera_id) in keys]
+
+
+def dynamic_keys_by_keyframe(conn: sa.Connection, until_obs_id: int) -> dict[tuple[str, int], set[tuple]]:
+    """Which track keys have observations in which keyframe (to find the tracks a pose change moves)."""
+    rows = conn.execute(sa.text(
+        "SELECT DISTINCT agent_id, keyframe_seq, track_instance_id, camera_id FROM observations "
+        "WHERE kind = 'dynamic' AND track_instance_id IS NOT NULL AND obs_id <= :until"), {"until": until_obs_id}).all()
+    out: dict[tuple[str, int], set[tuple]] = defaultdict(set)
+    for r in rows:
+        out[(r.agent_id, int(r.keyframe_seq))].add((r.agent_id, int(r.track_instance_id), r.camera_id or ""))
+    return out
+
+
+def pose_revisions_after(conn: sa.Connection, after: int) -> list[int]:
+    rows = conn.execute(sa.text("SELECT revision FROM pose_revisions WHERE revision > :a ORDER BY revision"),
+                        {"a": after}).all()
+    return [int(r.revision) for r in rows]
+
+
+def keyframe_poses_changed(conn: sa.Connection, after: int, until: int) -> dict[tuple[str, int], np.ndarray]:
+    """T_world_keyframe of every keyframe changed in a pose revision in (after, until]: the newest row each."""
+    rows = conn.execute(sa.text(
+        f"SELECT p.agent_id, p.seq, p.revision, {_WORLD} FROM keyframe_poses p "
+        "WHERE p.revision > :a AND p.revision <= :u ORDER BY p.agent_id, p.seq, p.revision"),
+        {"a": after, "u": until}).all()
+    return {(r.agent_id, int(r.seq)): pose_from_row(r, "world") for r in rows}  # later rows overwrite earlier
+
+
+def keyframe_pose_history(conn: sa.Connection, until: int) -> dict[tuple[str, int], list[tuple[int, np.ndarray]]]:
+    """Every pose row up to ``until``, per keyframe in revision order (a restarted builder replays them)."""
+    rows = conn.execute(sa.text(
+        f"SELECT p.agent_id, p.seq, p.revision, {_WORLD} FROM keyframe_poses p WHERE p.revision <= :u "
+        "ORDER BY p.agent_id, p.seq, p.revision"), {"u": until}).all()
+    out: dict[tuple[str, int], list] = defaultdict(list)
+    for r in rows:
+        out[(r.agent_id, int(r.seq))].append((int(r.revision), pose_from_row(r, "world")))
+    return dict(out)
+
+
+def trajectories(conn: sa.Connection, as_of: int) -> dict[str, np.ndarray]:
+    """agent -> (N, 3) world positions of its keyframes in seq order, as of pose revision ``as_of``."""
+    rows = conn.execute(sa.text(
+        "SELECT p.agent_id, p.seq, p.world_tx, p.world_ty, p.world_tz FROM keyframe_poses p JOIN "
+        "(SELECT agent_id, seq, max(revision) AS r FROM keyframe_poses WHERE revision <= :u GROUP BY agent_id, seq) m "
+        "ON p.agent_id = m.agent_id AND p.seq = m.seq AND p.revision = m.r ORDER BY p.agent_id, p.seq"),
+        {"u": as_of}).all()
+    by_agent: dict[str, list] = defaultdict(list)
+    for r in rows:
+        by_agent[r.agent_id].append((r.world_tx, r.world_ty, r.world_tz))
+    return {a: np.array(p, dtype=np.float64) for a, p in by_agent.items()}
+
+
+def current_members(conn: sa.Connection, layer: str) -> dict[int, frozenset]:
+    rows = conn.execute(sa.text(
+        "SELECT m.node_id, m.obs_id FROM graph_node_observations m JOIN graph_nodes n ON n.node_id = m.node_id "
+        "WHERE m.valid_to IS NULL AND n.layer = :layer"), {"layer": layer}).all()
+    out: dict[int, set] = defaultdict(set)
+    for r in rows:
+        out[int(r.node_id)].add(int(r.obs_id))
+    return {n: frozenset(s) for n, s in out.items()}
+
+
+def current_edges(conn: sa.Connection, kinds) -> list[tuple[int, int, int, str]]:
+    """(edge_id, source, target, kind) of the current edges of the given kinds."""
+    rows = conn.execute(sa.text("SELECT edge_id, source, target, kind FROM graph_edges WHERE valid_to IS NULL "
+                                "AND kind IN :kinds ORDER BY edge_id").bindparams(sa.bindparam("kinds", expanding=True)),
+                        {"kinds": list(kinds)}).all()
+    return [(int(r.edge_id), int(r.source), int(r.target), r.kind) for r in rows]
+
+
+def max_attribute(conn: sa.Connection, layer: str, kind: str, name: str) -> int | None:
+    """Largest integer attribute ``name`` over every version ever of the nodes of a layer and kind."""
+    rows = conn.execute(sa.text("SELECT v.attributes FROM graph_node_versions v JOIN graph_nodes n "
+                                "ON n.node_id = v.node_id WHERE n.layer = :l AND n.kind = :k"),
+                        {"l": layer, "k": kind}).all()
+    values = [(r.attributes if isinstance(r.attributes, dict) else json.loads(r.attributes or "{}")).get(name)
+              for r in rows]
+    return max((int(v) for v in values if v is not None), default=None)
+
+
+def event_counts(conn: sa.Connection, revisions) -> dict[str, int]:
+    revisions = list(revisions)
+    if not revisions:
+        return {}
+    rows = conn.execute(sa.text("SELECT kind, count(*) AS n FROM graph_events WHERE revision IN :r GROUP BY kind")
+                        .bindparams(sa.bindparam("r", expanding=True)), {"r": revisions}).all()
+    return {r.kind: int(r.n) for r in rows}
+
+
+def read_progress(conn: sa.Connection) -> BuilderProgress | None:
+    row = conn.execute(sa.text("SELECT pose_revision, last_obs_id, graph_revision FROM scene_builder_progress "
+                               "WHERE singleton = 1")).first()
+    return None if row is None else BuilderProgress(int(row.pose_revision), int(row.last_obs_id),
+                                                    int(row.graph_revision))
+
+
+def write_progress(conn: sa.Connection, progress: BuilderProgress) -> None:
+    """Upsert the singleton row, in the caller's transaction."""
+    params = {"p": progress.pose_revision, "o": progress.last_obs_id, "g": progress.graph_revision}
+    exists = conn.execute(sa.text("SELECT count(*) FROM scene_builder_progress WHERE singleton = 1")).scalar_one()
+    if exists:
+        conn.execute(sa.text("UPDATE scene_builder_progress SET pose_revision = :p, last_obs_id = :o, "
+                             "graph_revision = :g WHERE singleton = 1"), params)
+    else:
+        conn.execute(sa.text("INSERT INTO scene_builder_progress (singleton, pose_revision, last_obs_id, "
+                             "graph_revision) VALUES (1, :p, :o, :g)"), params)
+
+
+def current_graph_revision(conn: sa.Connection) -> int:
+    return int(conn.execute(sa.text("SELECT coalesce(max(revision), 0) FROM graph_revisions")).scalar_one())

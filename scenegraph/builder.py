@@ -1,0 +1,206 @@
+"""The scene-graph builder: keeps the store's versioned graph current under pose revisions and observations.
+
+``step()`` does, in order:
+1. each new pose revision R, one transaction: the keyframes R moves by more than the threshold get their
+   new pose (``FusionState.apply_poses``: re-transform, re-associate, merge, split), the tracks with
+   observations in them are rebuilt, and for the newest R the roads and intersections are recomputed
+   from the trajectories (stable ids: the previous RoadGraph); static observations that waited for a pose
+   are placed in a second graph revision of the same transaction. Events are caused by 'pose_revision'/R.
+2. new observations in batches, one transaction and graph revision each, caused by 'observation'.
+Every transaction also writes ``scene_builder_progress``, so a restarted builder (``builder_state.restore``)
+continues with the same node identities. Cost follows what moved: only moved keyframes' observations are
+re-placed; roads are recomputed from all trajectories (cheap), and their writes are only the changes.
+"""
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+
+from graph_store import scene_inputs as inputs
+from graph_store.scene_inputs import BuilderProgress
+from graph_store.scene_writer import GraphRevisionWriter
+from scenegraph.builder_state import BuilderState, moved, restore, static_observation, tracks_of
+from scenegraph.builder_sync import LazyRevision, sync_links, sync_roads, sync_tracks, write_fusion_diff
+from scenegraph.config import SceneGraphConfig
+from scenegraph.roads import build_road_graph
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class BuildReport:
+    revisions: tuple[int, ...]  # graph revisions written
+    events: dict[str, int]  # by kind
+    observations_placed: int  # static and dynamic observations newly placed in the world
+    keyframes_moved: int  # keyframes given a new applied pose (moved beyond the threshold, or first pose)
+    pose_revisions: int  # pose revisions consumed
+    timings: dict[str, float] = field(default_factory=dict)  # seconds per phase
+
+    @property
+    def changed(self) -> bool:
+        return bool(self.revisions)
+
+
+@dataclass
+class _Tally:
+    revisions: list = field(default_factory=list)
+    placed: int = 0
+    moved: int = 0
+    pose_revisions: int = 0
+    timings: Counter = field(default_factory=Counter)
+
+
+class SceneGraphBuilder:
+    def __init__(self, store, config: SceneGraphConfig = SceneGraphConfig()):
+        self.store = store
+        self.config = config
+        self._state: BuilderState | None = None
+
+    @property
+    def state(self) -> BuilderState:
+        if self._state is None:
+            t0 = time.perf_counter()
+            self._state = restore(self.store, self.config)
+            log.info("scene-graph builder: restored in %.2f s at %s", time.perf_counter() - t0, self._state.progress)
+        return self._state
+
+    def step(self) -> BuildReport:
+        tally = _Tally()
+        state = self.state
+        try:
+            with self.store.read() as conn:
+                revisions = inputs.pose_revisions_after(conn, state.progress.pose_revision)
+            for rev in revisions:
+                self._pose_revision(rev, rev == revisions[-1], tally)
+            while self._observations(tally):
+                pass
+        except BaseException:
+            self._state = None  # the failed transaction rolled back: rebuild from the store next time
+            raise
+        with self.store.read() as conn:
+            events = inputs.event_counts(conn, tally.revisions)
+        return BuildReport(tuple(tally.revisions), events, tally.placed, tally.moved, tally.pose_revisions,
+                           dict(tally.timings))
+
+    # -- pose revisions ------------------------------------------------------------------------
+    def _pose_revision(self, rev: int, newest: bool, tally: _Tally) -> None:
+        state, params, t0 = self.state, self.config.builder, time.perf_counter()
+        with self.store.write() as conn:
+            changed = inputs.keyframe_poses_changed(conn, state.progress.pose_revision, rev)
+            new_poses = {k: T for k, T in changed.items() if moved(state.applied.get(k), T, params)}
+            state.applied.update(new_poses)
+            tally.timings["read_poses"] += time.perf_counter() - t0
+            first = LazyRevision(conn, GraphRevisionWriter, "pose_revision", str(rev), rev)
+            diff = state.fusion.apply_poses(new_poses)
+            touched = write_fusion_diff(first, diff, state)
+            tally.timings["static"] += time.perf_counter() - t0
+            keys = set().union(*(state.dyn_keys_of_kf.get(k, set()) for k in new_poses))
+            touched |= self._tracks(conn, first, keys, state.progress.last_obs_id)
+            t1 = time.perf_counter()
+            if newest:
+                touched |= self._roads(conn, first, rev)
+            sync_links(first, touched, state, self.config.tracks)
+            tally.timings["roads_links"] += time.perf_counter() - t1
+            waiting = [o for k in new_poses for o in state.pending.pop(k, ())]
+            second = LazyRevision(conn, GraphRevisionWriter, "observation", "waited for pose revision " + str(rev), rev)
+            self._place_static(second, waiting)
+            tally.placed += len(waiting)
+            self._commit(conn, [first, second], BuilderProgress(rev, state.progress.last_obs_id, 0), tally)
+        tally.moved += len(new_poses)
+        tally.pose_revisions += 1
+        tally.timings["pose_revisions"] += time.perf_counter() - t0
+
+    def _roads(self, conn, rev: LazyRevision, pose_revision: int) -> set[int]:
+        """Recompute roads/intersections; when they changed, every 'on' link is re-decided."""
+        state = self.state
+        graph = build_road_graph(inputs.trajectories(conn, pose_revision), self.config.roads, state.roads)
+        if not sync_roads(rev, graph, state):
+            return set()
+        live = {*state.intersection_node.values(), *state.road_node.values()}
+        state.links = {n: link for n, link in state.links.items() if link[1] in live}  # ended with their target
+        return {*state.node_of_object.values(), *(node for node, _ in state.track_nodes.values())}
+
+    # -- observations --------------------------------------------------------------------------
+    def _observations(self, tally: _Tally) -> bool:
+        state, t0 = self.state, time.perf_counter()
+        with self.store.write() as conn:
+            rows = inputs.observations_after(conn, state.progress.last_obs_id, self.config.builder.observation_batch)
+            if not rows:
+                return False
+            last = rows[-1].obs_id
+            rev = LazyRevision(conn, GraphRevisionWriter, "observation", f"{rows[0].obs_id}-{last}",
+                               state.progress.pose_revision)
+            static = [s for s in (static_observation(o, self.config.builder) for o in rows) if s is not None]
+            ready = [s for s in static if s.keyframe in state.applied]
+            for s in static:
+                if s.keyframe not in state.applied:
+                    state.pending.setdefault(s.keyframe, []).append(s)
+            touched = self._place_static(rev, ready)
+            keys = set()
+            for o in rows:
+                if o.kind == "dynamic" and o.track_instance_id is not None:
+                    key = (o.keyframe[0], o.track_instance_id, o.camera_id)
+                    state.dyn_keys_of_kf.setdefault(o.keyframe, set()).add(key)
+                    if o.keyframe in state.applied:  # the others join their track when the pose comes
+                        keys.add(key)
+                        tally.placed += 1
+            touched |= self._tracks(conn, rev, keys, last)
+            sync_links(rev, touched, state, self.config.tracks)
+            tally.placed += len(ready)
+            self._commit(conn, [rev], BuilderProgress(state.progress.pose_revision, last, 0), tally)
+        tally.timings["observations"] += time.perf_counter() - t0
+        return True
+
+    def _place_static(self, rev: LazyRevision, observations) -> set[int]:
+        if not observations:
+            return set()
+        touched = write_fusion_diff(rev, self.state.fusion.add_observations(observations), self.state)
+        sync_links(rev, touched, self.state, self.config.tracks)
+        return touched
+
+    def _tracks(self, conn, rev: LazyRevision, keys: set, until_obs_id: int) -> set[int]:
+        if not keys:
+            return set()
+        rows = inputs.dynamic_observations_of(conn, keys, until_obs_id)
+        return sync_tracks(rev, keys, tracks_of(rows, self.state.applied), self.state)
+
+    def _commit(self, conn, revisions: list[LazyRevision], progress: BuilderProgress, tally: _Tally) -> None:
+        """Flush the revisions that were opened, then the progress marker, in the caller's transaction."""
+        written = [r for r in (rev.flush() for rev in revisions) if r is not None]
+        graph_revision = written[-1] if written else self.state.progress.graph_revision
+        progress = BuilderProgress(progress.pose_revision, progress.last_obs_id, graph_revision)
+        inputs.write_progress(conn, progress)
+        self.state.progress = progress
+        tally.revisions += written
+
+
+def run_builder(store_url: str, stop_event: threading.Event | None = None, poll_s: float | None = None,
+                config: SceneGraphConfig = SceneGraphConfig()) -> None:
+    """Run the builder until ``stop_event`` is set (the entry point of ``urbansg scenegraph``)."""
+    from graph_store import open_store
+
+    stop_event = stop_event or threading.Event()
+    with open_store(store_url) as store:
+        run_builder_on(store, stop_event, poll_s, config)
+
+
+def run_builder_on(store, stop_event: threading.Event, poll_s: float | None = None,
+                   config: SceneGraphConfig = SceneGraphConfig()) -> None:
+    """The builder loop on an open Store (``urbansg serve`` hosts it this way on DuckDB)."""
+    poll = config.builder.poll_s if poll_s is None else poll_s
+    builder = SceneGraphBuilder(store, config)
+    while not stop_event.is_set():
+        try:
+            report = builder.step()
+        except Exception:  # keep running: the next step restores from the store
+            log.exception("scene-graph builder step failed")
+            stop_event.wait(max(poll, 1.0))
+            continue
+        if report.changed:
+            log.info("scene graph: revisions %s, events %s, %d observations placed, %d keyframes moved",
+                     list(report.revisions), report.events, report.observations_placed, report.keyframes_moved)
+        else:
+            stop_event.wait(poll)

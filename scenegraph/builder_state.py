@@ -1,0 +1,166 @@
+"""The builder's in-memory state, and how a (re)started builder rebuilds it from the store alone.
+
+Restart rule: every observation up to ``progress.last_obs_id`` whose keyframe has an applied pose is
+placed; the others wait. The applied pose of a keyframe is replayed from its pose rows in revision order:
+it switches to a row that differs from the applied one by more than the move threshold (the builder
+applies revisions one at a time with the same rule), so a restart sees exactly the poses the graph was
+built with. Static fusion is order independent, so its components equal the stored nodes' member sets,
+which gives back the node of each object; tracks are found by (agent, instance, camera, segment).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from graph_store import scene_inputs as inputs
+from graph_store import scene_reads
+from graph_store.records import Box3
+from graph_store.scene_inputs import BuilderProgress, ObservationRow
+from scenegraph.config import BuilderParams, SceneGraphConfig
+from scenegraph.fusion import FusionState, StaticObservation
+from scenegraph.labels import DYNAMIC, STATIC, canonical_label
+from scenegraph.roads import Intersection, IntersectionDiff, Road, RoadGraph
+from scenegraph.tracks import DynamicObservation, Track, build_tracks
+from urbansg.errors import InvariantError
+
+TrackKey = tuple  # (agent, tracker instance id, camera)
+SegmentKey = tuple  # (TrackKey, segment)
+
+
+@dataclass
+class BuilderState:
+    progress: BuilderProgress
+    fusion: FusionState
+    node_of_object: dict[int, int] = field(default_factory=dict)  # fusion object id -> node id
+    applied: dict[tuple, np.ndarray] = field(default_factory=dict)  # (agent, seq) -> applied T_world_keyframe
+    pending: dict[tuple, list[StaticObservation]] = field(default_factory=dict)  # keyframe -> waiting observations
+    dyn_keys_of_kf: dict[tuple, set] = field(default_factory=dict)
+    track_nodes: dict[SegmentKey, tuple[int, tuple]] = field(default_factory=dict)  # -> (node id, stored fields)
+    tracks: dict[SegmentKey, Track] = field(default_factory=dict)
+    roads: RoadGraph | None = None
+    intersection_node: dict[int, int] = field(default_factory=dict)  # algorithm id -> node id
+    road_node: dict[tuple, int] = field(default_factory=dict)  # (end, end) -> node id
+    road_fields: dict[int, tuple] = field(default_factory=dict)  # road-layer node -> stored fields
+    links: dict[int, tuple[int, int]] = field(default_factory=dict)  # node -> ('on' edge id, target node)
+
+
+def moved(before: np.ndarray | None, after: np.ndarray, params: BuilderParams) -> bool:
+    if before is None:
+        return True
+    dt = float(np.linalg.norm(after[:3, 3] - before[:3, 3]))
+    cos = (np.trace(before[:3, :3].T @ after[:3, :3]) - 1) / 2
+    return dt > params.move_threshold_m or math.acos(max(-1.0, min(1.0, cos))) > params.move_threshold_rad
+
+
+def replay_applied(history: dict, params: BuilderParams) -> dict[tuple, np.ndarray]:
+    applied = {}
+    for key, rows in history.items():
+        for _, T in rows:
+            if moved(applied.get(key), T, params):
+                applied[key] = T
+    return applied
+
+
+def static_observation(o: ObservationRow, params: BuilderParams) -> StaticObservation | None:
+    label = canonical_label(o.label)
+    if o.kind != "static" or label is None or label.layer != STATIC:
+        return None
+    box = o.box or Box3(tuple(o.position), (params.default_box_m,) * 3)
+    return StaticObservation(o.obs_id, label.cls, box, o.keyframe, o.score)
+
+
+def dynamic_observation(o: ObservationRow, T: np.ndarray) -> DynamicObservation | None:
+    label = canonical_label(o.label)
+    if o.kind != "dynamic" or o.track_instance_id is None or label is None or label.layer != DYNAMIC:
+        return None
+    world = T[:3, :3] @ np.asarray(o.position, dtype=float) + T[:3, 3]  # the world at observation time
+    return DynamicObservation(o.keyframe[0], o.camera_id, o.track_instance_id, float(o.stamp or 0.0),
+                              tuple(float(v) for v in world), label.cls, o.obs_id)
+
+
+def tracks_of(rows: list[ObservationRow], applied: dict) -> list[Track]:
+    dyn = [dynamic_observation(o, applied[o.keyframe]) for o in rows if o.keyframe in applied]
+    return list(build_tracks([d for d in dyn if d is not None]).tracks)
+
+
+def track_fields(t: Track) -> tuple:
+    """(label, position, attributes, members): what a track node stores; compared to skip no-op versions."""
+    parked = t.state == "parked"
+    # a parked car is where it stands (median); a moving one where it was last seen
+    pos = np.median(t.positions, axis=0) if parked else t.positions[-1]
+    agent, instance, camera = t.key
+    attributes = {"parked": parked, "agent_id": agent, "camera": camera, "instance": int(instance),
+                  "segment": int(t.segment), "motion_m": float(t.motion_m), "n_observations": len(t.obs_ids),
+                  "first_stamp": float(t.stamps[0]), "last_stamp": float(t.stamps[-1])}
+    return t.label, tuple(float(v) for v in pos), attributes, frozenset(int(o) for o in t.obs_ids)
+
+
+def restore(store, config: SceneGraphConfig) -> BuilderState:
+    params = config.builder
+    with store.read() as conn:
+        progress = inputs.read_progress(conn) or BuilderProgress(0, 0, 0)
+        applied = replay_applied(inputs.keyframe_pose_history(conn, progress.pose_revision), params)
+        static = inputs.observations_after(conn, 0, until_obs_id=progress.last_obs_id, kind="static")
+        dynamic = inputs.observations_after(conn, 0, until_obs_id=progress.last_obs_id, kind="dynamic")
+        members = inputs.current_members(conn, "static")
+        track_members = inputs.current_members(conn, "dynamic")
+        nodes = scene_reads.nodes_as_of(conn)
+        edges = inputs.current_edges(conn, ("on",))
+        every_intersection_id = inputs.max_attribute(conn, "road", "intersection", "intersection_id")
+    state = BuilderState(progress, FusionState(config.fusion), applied=applied)
+    _restore_static(state, static, members, params)
+    _restore_tracks(state, dynamic, [n for n in nodes if n.layer == "dynamic"], track_members)
+    _restore_roads(state, [n for n in nodes if n.layer == "road"], every_intersection_id)
+    state.links = {src: (eid, dst) for eid, src, dst, _ in edges}
+    return state
+
+
+def _restore_static(state: BuilderState, rows: list[ObservationRow], members: dict[int, frozenset],
+                    params: BuilderParams) -> None:
+    state.fusion.set_poses(state.applied)
+    obs = [s for s in (static_observation(o, params) for o in rows) if s is not None]
+    placed = [s for s in obs if s.keyframe in state.applied]
+    for s in obs:
+        if s.keyframe not in state.applied:
+            state.pending.setdefault(s.keyframe, []).append(s)
+    state.fusion.add_observations(placed)
+    by_members = {m: n for n, m in members.items()}
+    for fid, obj in state.fusion.objects.items():
+        if obj.members not in by_members:
+            raise InvariantError(f"the stored static layer does not match its observations (object of "
+                                 f"{len(obj.members)} observations, first {min(obj.members)}): rebuild the graph")
+        state.node_of_object[fid] = by_members[obj.members]
+
+
+def _restore_tracks(state: BuilderState, rows: list[ObservationRow], nodes, members: dict[int, frozenset]) -> None:
+    for o in rows:
+        if o.track_instance_id is not None:
+            state.dyn_keys_of_kf.setdefault(o.keyframe, set()).add((o.keyframe[0], o.track_instance_id, o.camera_id))
+    for t in tracks_of(rows, state.applied):
+        state.tracks[(t.key, t.segment)] = t
+    for n in nodes:
+        a = n.attributes
+        key = ((a["agent_id"], int(a["instance"]), a["camera"]), int(a["segment"]))
+        state.track_nodes[key] = (n.node_id, (n.label, tuple(n.position), a, members.get(n.node_id, frozenset())))
+
+
+def _restore_roads(state: BuilderState, nodes, max_intersection_id: int | None) -> None:
+    intersections, roads = {}, {}
+    for n in nodes:
+        a = n.attributes
+        state.road_fields[n.node_id] = (tuple(n.position), a)
+        if n.kind == "intersection":
+            iid = int(a["intersection_id"])
+            state.intersection_node[iid] = n.node_id
+            intersections[iid] = Intersection(iid, tuple(n.position), int(a["n_turn_points"]), tuple(a["agents"]))
+        else:
+            ends = (int(a["ends"][0]), int(a["ends"][1]))
+            state.road_node[ends] = n.node_id
+            roads[ends] = Road(ends, float(a["length_m"]), np.array(a["polyline"], dtype=float),
+                               int(a["traversals"]), tuple(a["agents"]))
+    if intersections or max_intersection_id is not None:
+        empty = IntersectionDiff((), {}, (), {}, ())
+        state.roads = RoadGraph(intersections, roads, np.zeros((0, 3)), (), empty, (), (),
+                                {"next_id": (max_intersection_id or 0) + 1})

@@ -1,0 +1,215 @@
+"""Turning the algorithms' results into store verbs on one graph revision (``GraphRevisionWriter``).
+
+Every function stages only what changed and returns the node ids it touched, so the writes of a
+revision scale with the change. Static objects: FusionDiff events map one to one to the verbs.
+Tracks: one node per (agent, instance, camera, segment). Roads: intersection nodes keep their node
+through ``build_road_graph``'s stable ids (a move is a 'retransform'); road nodes are keyed by their ends.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from scenegraph.builder_state import BuilderState, track_fields
+from scenegraph.config import TrackParams
+from scenegraph.identity import FusedObject, FusionDiff
+from scenegraph.links import RoadLinker
+from scenegraph.roads import RoadGraph
+from scenegraph.tracks import Track, link_track
+
+
+class LazyRevision:
+    """A graph revision opened on first use, so a step with nothing to change writes no revision."""
+
+    def __init__(self, conn, writer_cls, cause_kind: str, cause_ref: str, pose_revision: int | None):
+        self._args = (conn, cause_kind, cause_ref, pose_revision)
+        self._cls = writer_cls
+        self._writer = None
+        self._prefetch: set[int] = set()
+
+    @property
+    def w(self):
+        if self._writer is None:
+            self._writer = self._cls(*self._args)
+            self._writer.prefetch(self._prefetch)
+        return self._writer
+
+    def prefetch(self, node_ids) -> None:
+        """Current versions to load in one query, if and when the revision opens."""
+        if self._writer is None:
+            self._prefetch.update(node_ids)
+        else:
+            self._writer.prefetch(node_ids)
+
+    @property
+    def opened(self) -> bool:
+        return self._writer is not None
+
+    def flush(self) -> int | None:
+        return self._writer.flush() if self._writer is not None else None
+
+
+def _static_fields(obj: FusedObject) -> dict:
+    return {"label": obj.label, "position": obj.position, "box": obj.box3,
+            "attributes": {"n_observations": len(obj.members), "n_keyframes": obj.n_keyframes}}
+
+
+def write_fusion_diff(rev: LazyRevision, diff: FusionDiff, state: BuilderState) -> set[int]:
+    """Stage the diff's events; returns the node ids that now exist and changed."""
+    if not diff.events:
+        return set()
+    rev.prefetch([state.node_of_object[f] for f in (*diff.objects, *diff.removed) if f in state.node_of_object])
+    node_of, w = state.node_of_object, rev.w
+    for e in diff.events:
+        obj = diff.objects.get(e.object_id)
+        if e.kind == "create":
+            node_of[e.object_id] = w.create_node("static", obj.label, **_static_fields(obj))
+        elif e.kind == "update":
+            w.update_node(node_of[e.object_id], **_static_fields(obj))
+        elif e.kind == "retransform":
+            w.retransform_node(node_of[e.object_id], position=obj.position, box=obj.box3)
+        elif e.kind == "merge":
+            w.merge_nodes(node_of[e.object_id], [node_of[a] for a in e.others], **_static_fields(obj))
+        elif e.kind == "split":
+            parts = [_static_fields(diff.objects[p]) for p in (e.object_id, *e.others)]
+            for fid, nid in zip(e.others, w.split_node(node_of[e.object_id], parts)[1:]):
+                node_of[fid] = nid
+        elif e.kind == "delete":
+            w.delete_node(node_of[e.object_id])
+    for fid in diff.removed:
+        state.links.pop(node_of.pop(fid), None)  # the writer ends the edges of ended nodes
+    changed = set()
+    for e in diff.events:
+        for fid in (e.object_id, *e.others):
+            if fid in diff.objects and fid in node_of:
+                changed.add(node_of[fid])
+                if e.kind != "retransform":
+                    w.set_members(node_of[fid], diff.objects[fid].members)
+    return changed
+
+
+def sync_tracks(rev: LazyRevision, keys: set, tracks: list[Track], state: BuilderState) -> set[int]:
+    """Replace the tracks of ``keys`` by ``tracks`` (all segments of those keys, rebuilt)."""
+    new = {(t.key, t.segment): t for t in tracks}
+    old = {sk for sk in state.track_nodes if sk[0] in keys}
+    changed: set[int] = set()
+    for sk in sorted(old - set(new)):
+        node_id, _ = state.track_nodes.pop(sk)
+        state.tracks.pop(sk, None)
+        rev.w.delete_node(node_id)
+        state.links.pop(node_id, None)
+    if old & set(new):
+        rev.prefetch([state.track_nodes[sk][0] for sk in old & set(new)])
+    for sk in sorted(new):
+        t, fields = new[sk], track_fields(new[sk])
+        state.tracks[sk] = t
+        if sk in state.track_nodes and state.track_nodes[sk][1] == fields:
+            continue
+        label, position, attributes, members = fields
+        if sk not in state.track_nodes:
+            node_id = rev.w.create_node("dynamic", label, position=position, label=label, attributes=attributes)
+        else:
+            node_id, (o_label, _, o_attributes, o_members) = state.track_nodes[sk]
+            same = (o_label, o_members) == (label, members) and _same_but_motion(o_attributes, attributes)
+            rev.w.update_node(node_id, event_kind="retransform" if same else "update", position=position,
+                              label=label, attributes=attributes)
+        rev.w.set_members(node_id, members)
+        state.track_nodes[sk] = (node_id, fields)
+        changed.add(node_id)
+    return changed
+
+
+def _same_but_motion(a: dict, b: dict) -> bool:
+    """A pose change moves a track (and can change its extent) without changing what it is."""
+    skip = {"motion_m", "parked"}
+    return {k: v for k, v in a.items() if k not in skip} == {k: v for k, v in b.items() if k not in skip}
+
+
+def _intersection_fields(i) -> tuple:
+    return tuple(i.position), {"intersection_id": i.intersection_id, "n_turn_points": i.n_turn_points,
+                               "agents": list(i.agents)}
+
+
+def _road_fields(r) -> tuple:
+    line = np.asarray(r.polyline, dtype=float)
+    return (tuple(float(v) for v in line[len(line) // 2]),
+            {"ends": list(r.ends), "length_m": float(r.length_m), "traversals": int(r.traversals),
+             "agents": list(r.agents), "polyline": line.tolist()})
+
+
+def sync_roads(rev: LazyRevision, graph: RoadGraph, state: BuilderState) -> bool:
+    """Stage the road layer of ``graph``; returns whether anything changed."""
+    changed, inode = False, state.intersection_node
+    rev.prefetch([*inode.values(), *state.road_node.values()])
+    for ends in graph.roads_removed:  # before the intersections: a road may end with its intersection
+        node_id = state.road_node.pop(ends)
+        rev.w.delete_node(node_id)
+        state.road_fields.pop(node_id)
+        changed = True
+    for iid in graph.diff.deleted:
+        node_id = inode.pop(iid)
+        rev.w.delete_node(node_id)
+        state.road_fields.pop(node_id)
+        changed = True
+    for iid, i in graph.intersections.items():
+        position, attributes = _intersection_fields(i)
+        if iid not in inode:
+            inode[iid] = rev.w.create_node("road", "intersection", position=position, label="intersection",
+                                       attributes=attributes)
+        elif state.road_fields[inode[iid]] == (position, attributes):
+            continue
+        elif iid in graph.diff.moved:
+            old, new = graph.diff.moved[iid]
+            rev.w.update_node(inode[iid], event_kind="retransform", position=position, attributes=attributes,
+                          details={"from": list(old), "to": list(new)})
+        else:
+            rev.w.update_node(inode[iid], position=position, attributes=attributes)
+        state.road_fields[inode[iid]] = (position, attributes)
+        changed = True
+    for ends, r in graph.roads.items():
+        position, attributes = _road_fields(r)
+        if ends not in state.road_node:
+            node_id = rev.w.create_node("road", "road", position=position, label="road", attributes=attributes)
+            rev.w.add_edge(node_id, inode[ends[0]], "road_from")
+            rev.w.add_edge(node_id, inode[ends[1]], "road_to")
+            state.road_node[ends] = node_id
+        elif state.road_fields[state.road_node[ends]] == (position, attributes):
+            continue
+        else:
+            rev.w.update_node(state.road_node[ends], position=position, attributes=attributes)
+        state.road_fields[state.road_node[ends]] = (position, attributes)
+        changed = True
+    state.roads = graph
+    return changed
+
+
+def _target_node(state: BuilderState, link) -> int | None:
+    if link is None:
+        return None
+    return state.intersection_node.get(link.target) if link.kind == "intersection" else state.road_node.get(link.target)
+
+
+def sync_links(rev: LazyRevision, node_ids: set[int], state: BuilderState, params: TrackParams) -> int:
+    """Re-decide the 'on' edge of the given static and track nodes; returns the number of edges changed."""
+    if state.roads is None or not node_ids:
+        return 0
+    statics = {nid: fid for fid, nid in state.node_of_object.items() if nid in node_ids}
+    track_of = {state.track_nodes[sk][0]: t for sk, t in state.tracks.items()
+                if sk in state.track_nodes and state.track_nodes[sk][0] in node_ids}
+    objects = state.fusion.objects
+    order = sorted(statics)
+    targets = dict(zip(order, (_target_node(state, link) for link in
+                               RoadLinker(state.roads, params).link([objects[statics[n]].position for n in order]))))
+    for nid, t in track_of.items():
+        targets[nid] = _target_node(state, link_track(t, state.roads, params))
+    n = 0
+    for nid in sorted(targets):
+        old = state.links.get(nid)
+        if (old[1] if old else None) == targets[nid]:
+            continue
+        if old:
+            rev.w.remove_edge(old[0])
+            del state.links[nid]
+        if targets[nid] is not None:
+            state.links[nid] = (rev.w.add_edge(nid, targets[nid], "on"), targets[nid])
+        n += 1
+    return n

@@ -1,0 +1,37 @@
+"""``urbansg scenegraph``: the scene-graph builder process; heavy imports stay inside the command."""
+from __future__ import annotations
+
+from typing import Optional
+
+import typer
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("scenegraph")
+    def scenegraph_cmd(db: Optional[str] = typer.Option(None, help="store URL (default: URBANSG_DB)"),
+                       once: bool = typer.Option(False, "--once", help="bring the graph up to date once and exit"),
+                       poll_s: float = typer.Option(1.0, help="idle wait between steps (seconds)")) -> None:
+        """Keep the scene graph current under pose revisions and observations (restart-safe)."""
+        import logging
+        import signal
+        import threading
+
+        from urbansg.config import load_settings
+
+        logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+        url = load_settings(db=db).db
+        if once:
+            from graph_store import open_store
+            from scenegraph.builder import SceneGraphBuilder
+
+            with open_store(url) as store:
+                report = SceneGraphBuilder(store).step()
+            typer.echo(f"revisions {list(report.revisions)}  events {report.events}  "
+                       f"placed {report.observations_placed}  keyframes moved {report.keyframes_moved}")
+            return
+        from scenegraph.builder import run_builder
+
+        stop = threading.Event()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, lambda *_: stop.set())
+        run_builder(url, stop, poll_s)
