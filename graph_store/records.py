@@ -163,3 +163,15 @@ class NodeHistory:
     node_id: int
     versions: tuple[NodeVersion, ...]
     events: tuple[GraphEvent, ...]
+
+
+@dataclass(frozen=True)
+class GraphDiff:
+    """What changed between two revisions: nodes that appeared, disappeared, or got a new version."""
+
+    from_revision: int
+    to_revision: int
+    added: tuple[NodeVersion, ...]
+    removed: tuple[NodeVersion, ...]
+    changed: tuple[tuple[NodeVersion, NodeVersion], ...]  # (before, after)
+    events: tuple[GraphEvent, ...]

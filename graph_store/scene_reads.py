@@ -6,7 +6,7 @@ from dataclasses import replace
 
 import sqlalchemy as sa
 
-from graph_store.records import Box3, EdgeVersion, GraphEvent, GraphRevisionInfo, NodeHistory, NodeVersion
+from graph_store.records import Box3, EdgeVersion, GraphDiff, GraphEvent, GraphRevisionInfo, NodeHistory, NodeVersion
 from urbansg.errors import NotFoundError
 
 _NODE_SELECT = "SELECT v.*, n.layer, n.kind FROM graph_node_versions v JOIN graph_nodes n USING (node_id)"
@@ -104,3 +104,14 @@ def members_as_of(conn: sa.Connection, node_id: int, revision: int | None = None
     rows = conn.execute(sa.text(f"SELECT obs_id FROM graph_node_observations m WHERE m.node_id = :n AND "
                                 f"{_as_of_clause('m', revision)}"), {"n": node_id, "rev": revision}).all()
     return {r.obs_id for r in rows}
+
+
+def diff_between(conn: sa.Connection, r1: int, r2: int) -> GraphDiff:
+    """Nodes added, removed and changed from revision ``r1`` to ``r2`` (r1 < r2), with the events between."""
+    before = {n.node_id: n for n in nodes_as_of(conn, r1)}
+    after = {n.node_id: n for n in nodes_as_of(conn, r2)}
+    changed = tuple((before[i], after[i]) for i in sorted(before.keys() & after.keys())
+                    if before[i].version != after[i].version)
+    return GraphDiff(r1, r2, tuple(after[i] for i in sorted(after.keys() - before.keys())),
+                     tuple(before[i] for i in sorted(before.keys() - after.keys())), changed,
+                     tuple(events_between(conn, r1, r2)))

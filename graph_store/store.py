@@ -233,6 +233,11 @@ class Store:
         with self.read() as conn:
             return scene_reads.members_as_of(conn, node_id, revision)
 
+    def diff(self, from_revision: int, to_revision: int):
+        """A GraphDiff: nodes added, removed, changed between two revisions, and the events that did it."""
+        with self.read() as conn:
+            return scene_reads.diff_between(conn, from_revision, to_revision)
+
     def graph_revisions(self):
         with self.read() as conn:
             return scene_reads.revisions(conn)

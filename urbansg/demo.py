@@ -1,7 +1,8 @@
-"""The main job (``make demo``): the server on embedded DuckDB, agent processes streaming over gRPC.
+"""The main job (``make demo``): the server on embedded DuckDB (hosting the SLAM worker and the
+scene-graph builder), agent processes streaming over gRPC, then a summary of what was stored.
 
 For now the agents stream *generated* keyframes (a synthetic drive past walls and poles); the
-simulator and the agent pipeline replace them in later issues, with the same command.
+simulator and the agent pipeline replace them in a later issue, with the same command.
 """
 from __future__ import annotations
 
@@ -72,8 +73,9 @@ def run_demo(n_agents: int = 3, keyframes_per_agent: int = 40, out_dir: str = "d
     db_url = f"duckdb:///{(out / 'urbansg.duckdb').resolve()}"
     upgrade_to_head(db_url)
     agents = {f"agent{i + 1}": secrets.token_hex(16) for i in range(n_agents)}
+    reader_token = secrets.token_hex(16)
     port = free_port()
-    env = {**os.environ, "URBANSG_TOKENS": ",".join(f"{a}={t}" for a, t in agents.items())}
+    env = {**os.environ, "URBANSG_TOKENS": ",".join(f"{a}={t}" for a, t in agents.items()) + f",*demo={reader_token}"}
     log_file = open(out / "server.log", "w")
     server = subprocess.Popen([sys.executable, "-m", "urbansg.cli", "serve", "--db", db_url,
                                "--listen", f"127.0.0.1:{port}"], env=env, stdout=log_file, stderr=subprocess.STDOUT)
@@ -82,6 +84,7 @@ def run_demo(n_agents: int = 3, keyframes_per_agent: int = 40, out_dir: str = "d
         wait_healthy(f"127.0.0.1:{port}", server)
         console.print(f"server up on 127.0.0.1:{port} ({db_url}); {n_agents} agents streaming generated keyframes")
         _stream_agents(agents, port, keyframes_per_agent, console, Progress)
+        _wait_for_slam(f"127.0.0.1:{port}", reader_token, n_agents * keyframes_per_agent, console)
     finally:
         server.send_signal(signal.SIGTERM)
         server.wait(60)
@@ -112,6 +115,32 @@ def _stream_agents(agents: dict[str, str], port: int, n: int, console, progress_
         raise SystemExit(f"agents reported rejected messages: {failures}")
 
 
+def _wait_for_slam(address: str, token: str, n_keyframes: int, console, timeout_s: float = 120.0) -> None:
+    """Follow the transforms stream until the SLAM worker has placed every keyframe, then let the builder catch up."""
+    import grpc
+
+    from ingest.client import channel_for
+    from urbansg.v1 import transforms_pb2, transforms_pb2_grpc
+
+    placed: set[tuple[str, int]] = set()
+    stub = transforms_pb2_grpc.TransformsServiceStub(channel_for(address, token))
+    stream = stub.Subscribe(transforms_pb2.SubscribeTransformsRequest(), timeout=timeout_s)
+    try:
+        with console.status("waiting for the SLAM worker") as status:
+            for revision in stream:
+                placed |= {(k.agent_id, k.seq) for k in revision.keyframes}
+                status.update(f"SLAM worker: revision {revision.revision}, {len(placed)}/{n_keyframes} keyframes placed")
+                if len(placed) >= n_keyframes:
+                    break
+    except grpc.RpcError as error:
+        if error.code() != grpc.StatusCode.DEADLINE_EXCEEDED:
+            raise
+        console.print(f"[yellow]the SLAM worker placed {len(placed)}/{n_keyframes} keyframes within {timeout_s:g} s")
+    finally:
+        stream.cancel()
+    time.sleep(3.0)  # the scene-graph builder polls every second
+
+
 def _print_summary(db_url: str, console, wall_s: float) -> None:
     from rich.table import Table
 
@@ -131,5 +160,9 @@ def _print_summary(db_url: str, console, wall_s: float) -> None:
     console.print(table)
     with open_store(db_url) as store:
         total = sum(store.keyframe_counts().values())
-    console.print(f"{total} keyframes in {wall_s:.1f} s. Query it yourself:\n"
+        revisions = store.latest_pose_revision()
+        objects = len(store.nodes_as_of(layer="static"))
+        events = len(store.events())
+    console.print(f"{total} keyframes in {wall_s:.1f} s; pose-graph revision {revisions.revision if revisions else 0}, "
+                  f"{objects} static objects, {events} scene-graph events. Query it yourself:\n"
                   f"  urbansg query --db {db_url} \"SELECT agent_id, seq, stamp, odom_tx, odom_ty FROM keyframes LIMIT 5\"")

@@ -206,3 +206,19 @@ def test_postgres_refuses_overlapping_versions_in_the_database(pg_url):
             with store.engine.begin() as conn:
                 conn.exec_driver_sql(f"INSERT INTO graph_node_versions (node_id, version, valid_from, x, y, z) "
                                      f"VALUES ({road}, 99, 1, 0, 0, 0)")
+
+
+def test_diff_between_revisions_matches_the_as_of_states(store):
+    road, a, b, c = _build_history(store)
+    revisions = [r.revision for r in store.graph_revisions()]
+    for r1, r2 in zip(revisions, revisions[1:]):
+        diff = store.diff(r1, r2)
+        before = {n.node_id: n for n in store.nodes_as_of(r1)}
+        after = {n.node_id: n for n in store.nodes_as_of(r2)}
+        assert {n.node_id for n in diff.added} == after.keys() - before.keys()
+        assert {n.node_id for n in diff.removed} == before.keys() - after.keys()
+        assert {x.node_id for x, _ in diff.changed} == {i for i in before.keys() & after.keys()
+                                                        if before[i] != after[i]}
+        assert {e.revision for e in diff.events} == {r2}
+    merge = store.diff(revisions[0], revisions[1])
+    assert [n.node_id for n in merge.removed] == [b] and [x.node_id for x, _ in merge.changed] == [a]
