@@ -9,6 +9,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import gtsam
+import logging
+
 import numpy as np
 
 from slam.config import SlamConfig
@@ -21,6 +23,9 @@ class FactorSpec:
     T: np.ndarray  # prior: T_world_key; between: T_key0_key1
 
 
+log = logging.getLogger(__name__)
+
+
 def _sigmas(rot: float, trans: float) -> np.ndarray:
     return np.array([rot] * 3 + [trans] * 3)  # Pose3 tangent order: rotation, then translation
 
@@ -31,6 +36,7 @@ class PoseGraph:
         self.factors: list[FactorSpec] = []
         self._prior_index: dict[int, int] = {}  # anchor key -> index into factors
         self._dropped: set[int] = set()
+        self.factorization = "CHOLESKY"  # switched to QR for good if Cholesky ever fails (see update)
         self._isam = self._new_isam()
         self._pending_graph = gtsam.NonlinearFactorGraph()
         self._pending_values = gtsam.Values()
@@ -50,10 +56,11 @@ class PoseGraph:
         return gtsam.noiseModel.Robust.Create(est.Create(self.config.robust_k), base)
 
     @staticmethod
-    def _new_isam() -> gtsam.ISAM2:
+    def _new_isam(factorization: str = "CHOLESKY") -> gtsam.ISAM2:
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(0.05)
         params.relinearizeSkip = 5
+        params.setFactorization(factorization)
         return gtsam.ISAM2(params)
 
     # -- building --------------------------------------------------------------------------
@@ -84,13 +91,23 @@ class PoseGraph:
     # -- optimising ------------------------------------------------------------------------
     def update(self, extra_iterations: int = 0) -> None:
         """Push pending factors and values into ISAM2."""
-        if self._pending_graph.size() or self._pending_values.size():
-            self._isam.update(self._pending_graph, self._pending_values)
-            self._pending_graph = gtsam.NonlinearFactorGraph()
-            self._pending_values = gtsam.Values()
-            self._pending_keys = {}
-        for _ in range(extra_iterations):
-            self._isam.update()
+        try:
+            if self._pending_graph.size() or self._pending_values.size():
+                self._isam.update(self._pending_graph, self._pending_values)
+                self._pending_graph = gtsam.NonlinearFactorGraph()
+                self._pending_values = gtsam.Values()
+                self._pending_keys = {}
+            for _ in range(extra_iterations):
+                self._isam.update()
+        except RuntimeError as error:
+            # Cholesky reported IndeterminantLinearSystem on a well-constrained 20k-keyframe city graph (ill
+            # conditioning over km-long chains); QR is slower (42 vs ~2 ms an update there) but stays solvable.
+            if self.factorization == "QR":
+                raise
+            log.warning("ISAM2 (Cholesky) failed: %s; switching to QR and re-solving in batch",
+                        (str(error).splitlines() or [type(error).__name__])[0])
+            self.factorization = "QR"
+            self.rebuild()
         self._dirty = True
 
     def rebuild(self, initial: dict[int, np.ndarray] | None = None) -> float:
@@ -109,7 +126,7 @@ class PoseGraph:
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(100)
         result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
-        self._isam = self._new_isam()
+        self._isam = self._new_isam(self.factorization)
         self._isam.update(graph, result)
         self._pending_graph, self._pending_values, self._pending_keys = gtsam.NonlinearFactorGraph(), gtsam.Values(), {}
         self._dirty = True
