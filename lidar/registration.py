@@ -107,6 +107,20 @@ def register(target: PreparedScan, source: PreparedScan, T_target_source_init: n
                               fitness_score(target, source, T, fitness_gate) if fitness_gate is not None else float("nan"))
 
 
+def register_to_voxel_map(voxel_map: small_gicp.GaussianVoxelMap, source: PreparedScan,
+                          T_map_source_init: np.ndarray | None = None,
+                          config: RegistrationConfig = RegistrationConfig()) -> RegistrationResult:
+    """VGICP of ``source`` against a Gaussian voxel map (e.g. a local map of several scans); the result
+    maps source points into the map frame. ``fitness`` is NaN (a voxel map has no points to measure)."""
+    init = np.eye(4) if T_map_source_init is None else np.asarray(T_map_source_init, dtype=np.float64)
+    result = small_gicp.align(voxel_map, source.cloud, init_T_target_source=init,
+                              max_correspondence_distance=config.max_correspondence_distance,
+                              num_threads=config.num_threads, max_iterations=config.max_iterations)
+    return RegistrationResult(np.array(result.T_target_source, dtype=np.float64), bool(result.converged),
+                              int(result.iterations), int(result.num_inliers), result.num_inliers / max(len(source), 1),
+                              float(result.error), float("nan"))
+
+
 def fitness_score(target: PreparedScan, source: PreparedScan, T_target_source: np.ndarray, gate: float = 5.0) -> float:
     moved = source.points @ T_target_source[:3, :3].T + T_target_source[:3, 3]
     indices, sq_dists = target.tree.batch_nearest_neighbor_search(moved, num_threads=1)

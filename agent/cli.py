@@ -1,0 +1,76 @@
+"""``urbansg agent``: run the vehicle pipeline on a dataset and stream it to a server."""
+from __future__ import annotations
+
+import os
+from typing import Optional
+
+import typer
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("agent")
+    def agent_cmd(
+        server: Optional[str] = typer.Option(None, help="server HOST:PORT (omit with --dry-run)"),
+        agent_id: str = typer.Option(..., help="this vehicle's agent id (must match its token)"),
+        dataset: str = typer.Option(..., help="sim:osm:PATH?seed=N, sim:procedural?..., kitti:PATH or robotcar:PATH"),
+        agent_index: int = typer.Option(0, help="which agent of a multi-agent simulation this process drives"),
+        token: Optional[str] = typer.Option(None, help="bearer token (default: URBANSG_AGENT_TOKEN)"),
+        detector: Optional[str] = typer.Option(None, help="none | sim | labels | onnx (default: sim for sim:, labels for kitti:)"),
+        onnx_model: Optional[str] = typer.Option(None, help="ONNX detector file (user-supplied; see docs/AGENT.md)"),
+        onnx_prompts: Optional[str] = typer.Option(None, help="JSON of token ids for the prompts"),
+        start_at: int = typer.Option(0, help="first frame (start in the middle of the sequence)"),
+        max_frames: Optional[int] = typer.Option(None, help="process at most this many frames"),
+        time_offset: Optional[float] = typer.Option(None, help="seconds added to source stamps (default: chosen at start)"),
+        dry_run: bool = typer.Option(False, help="run the pipeline without a server and print the summary"),
+        dump_config: bool = typer.Option(False, help="print the effective agent configuration and exit"),
+        progress: bool = typer.Option(True, help="progress bar on stderr"),
+    ) -> None:
+        """Odometry, keyframes and open-vocabulary perception on each frame, streamed to --server."""
+        from agent.config import AgentConfig, dump_config as dump
+        from urbansg.errors import UrbansgError
+
+        config = AgentConfig()
+        if dump_config:
+            typer.echo(dump(config))
+            return
+        try:
+            if dry_run:
+                from agent.runner import default_detector_kind, make_detector, run
+                from datasets.spec import open_dataset
+
+                det = make_detector(detector or default_detector_kind(dataset), onnx_model, onnx_prompts)
+                summary = run(open_dataset(dataset, agent=agent_index), config, det, None, start_at, max_frames, progress)
+                typer.echo(_summary_line(agent_id, summary))
+                return
+            if not server:
+                raise UrbansgError("--server HOST:PORT is required (or --dry-run)")
+            import grpc
+
+            from agent.service import stream_agent
+
+            try:
+                report = stream_agent(server, agent_id, token or os.environ.get("URBANSG_AGENT_TOKEN"), dataset,
+                                      agent_index, config, detector, start_at, max_frames, time_offset, progress,
+                                      onnx_model, onnx_prompts)
+            except grpc.RpcError as exc:
+                raise UrbansgError(f"server {server} refused: {exc.code().name}: {exc.details()}") from None
+        except UrbansgError as exc:
+            typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
+            raise typer.Exit(2)
+        stats = report.client
+        typer.echo(_summary_line(agent_id, report.summary) + f"; acked {stats.acked}, rejected {len(stats.rejected)}, "
+                   f"reconnects {stats.reconnects}; time offset {report.time_offset_s:.1f} s; T_world_odom "
+                   f"{'revision ' + str(report.world.revision) if report.world else 'not received yet'}")
+        if stats.rejected or not report.flushed:
+            first = stats.rejected[0] if stats.rejected else None
+            typer.secho(f"error: {len(stats.rejected)} messages rejected" + (f" (first: {first.code.name} {first.message})"
+                        if first else "") + ("" if report.flushed else "; not all messages acknowledged"),
+                        fg=typer.colors.RED, err=True)
+            raise typer.Exit(1)
+
+
+def _summary_line(agent_id: str, s) -> str:
+    stages = ", ".join(f"{k} {1e3 * v / max(s.frames, 1):.0f} ms" for k, v in s.stage_s.items())
+    return (f"{agent_id}: {s.frames} frames at {s.frames_per_s:.1f}/s ({stages}); {s.keyframes} keyframes, "
+            f"{s.odometry_failures} odometry failures, {s.static_observations} static and "
+            f"{s.dynamic_observations} dynamic observations")
