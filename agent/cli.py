@@ -44,15 +44,14 @@ def register(app: typer.Typer) -> None:
                 return
             if not server:
                 raise UrbansgError("--server HOST:PORT is required (or --dry-run)")
-            import grpc
-
             from agent.service import stream_agent
+            from ingest.client import RpcError
 
             try:
                 report = stream_agent(server, agent_id, token or os.environ.get("URBANSG_AGENT_TOKEN"), dataset,
                                       agent_index, config, detector, start_at, max_frames, time_offset, progress,
                                       onnx_model, onnx_prompts)
-            except grpc.RpcError as exc:
+            except RpcError as exc:
                 raise UrbansgError(f"server {server} refused: {exc.code().name}: {exc.details()}") from None
         except UrbansgError as exc:
             typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 from agent.config import AgentConfig
 from agent.runner import RunSummary, default_detector_kind, make_detector, run
 from agent.streaming import GrpcSink, choose_time_offset
-from agent.transforms import TransformsFollower, WorldTransform
+from ingest.transforms_client import TransformsFollower, WorldTransform
 from datasets.spec import open_dataset
 from ingest.client import AgentClient, ClientStats
 

@@ -16,6 +16,7 @@ import sqlalchemy as sa
 
 from graph_store import backends
 from graph_store.bulk import bulk_insert
+from graph_store.store import insert_pose_revision
 from graph_store.columns import POSE_FIELDS, pose_columns, pose_from_row
 from graph_store.records import AgentTransformRecord, KeyframePoseRecord
 
@@ -45,26 +46,11 @@ class LoopEdgeRow:
     joined: bool
 
 
-def _insert_pose_revision(conn: sa.Connection, cause: str, agents: Sequence[AgentTransformRecord],
-                          keyframes: Sequence[KeyframePoseRecord], diagnostics: dict) -> int:
-    """Mirrors Store.write_pose_revision, inside the caller's transaction."""
-    revision = backends.next_ids(conn, "pose_revision_seq", 1)[0]
-    conn.execute(sa.text("INSERT INTO pose_revisions (revision, created_at, cause, diagnostics) VALUES (:r, :t, :c, :d)"),
-                 {"r": revision, "t": time.time(), "c": cause, "d": json.dumps(diagnostics)})
-    bulk_insert(conn, "pose_revision_agents", {
-        "revision": [revision] * len(agents), "agent_id": [a.agent_id for a in agents],
-        "map_id": [a.map_id for a in agents], **pose_columns("world_odom", [a.T_world_odom for a in agents])})
-    bulk_insert(conn, "keyframe_poses", {
-        "revision": [revision] * len(keyframes), "agent_id": [k.agent_id for k in keyframes],
-        "seq": [k.seq for k in keyframes], **pose_columns("world", [k.T_world_keyframe for k in keyframes])})
-    return revision
-
-
 def commit_slam_batch(store, cause: str, agents: Sequence[AgentTransformRecord],
                       keyframes: Sequence[KeyframePoseRecord], diagnostics: dict,
                       consumed: Sequence[SlamKeyframeRow], edges: Sequence[LoopEdgeRow]) -> int:
     with store.write() as conn:
-        revision = _insert_pose_revision(conn, cause, agents, keyframes, diagnostics)
+        revision = insert_pose_revision(conn, cause, agents, keyframes, diagnostics)
         bulk_insert(conn, "slam_keyframes", {
             "arrival": [r.arrival for r in consumed], "node_key": [r.node_key for r in consumed],
             "agent_id": [r.agent_id for r in consumed], "seq": [r.seq for r in consumed],

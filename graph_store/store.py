@@ -158,17 +158,7 @@ class Store:
     def write_pose_revision(self, cause: str, agents: Sequence[AgentTransformRecord],
                             keyframes: Sequence[KeyframePoseRecord], diagnostics: dict | None = None) -> int:
         with self.write() as conn:
-            revision = backends.next_ids(conn, "pose_revision_seq", 1)[0]
-            conn.execute(sa.text("INSERT INTO pose_revisions (revision, created_at, cause, diagnostics) "
-                                 "VALUES (:r, :t, :c, :d)"),
-                         {"r": revision, "t": time.time(), "c": cause, "d": json.dumps(diagnostics or {})})
-            bulk_insert(conn, "pose_revision_agents", {
-                "revision": [revision] * len(agents), "agent_id": [a.agent_id for a in agents],
-                "map_id": [a.map_id for a in agents], **pose_columns("world_odom", [a.T_world_odom for a in agents])})
-            bulk_insert(conn, "keyframe_poses", {
-                "revision": [revision] * len(keyframes), "agent_id": [k.agent_id for k in keyframes],
-                "seq": [k.seq for k in keyframes], **pose_columns("world", [k.T_world_keyframe for k in keyframes])})
-        return revision
+            return insert_pose_revision(conn, cause, agents, keyframes, diagnostics or {})
 
     def pose_revisions_after(self, after: int = 0, agent_ids: Iterable[str] | None = None,
                              limit: int = 100) -> list[PoseRevisionRecord]:
@@ -245,6 +235,21 @@ class Store:
     def revision_at_time(self, t: float) -> int:
         with self.read() as conn:
             return scene_reads.revision_at_time(conn, t)
+
+
+def insert_pose_revision(conn: sa.Connection, cause: str, agents: Sequence[AgentTransformRecord],
+                         keyframes: Sequence[KeyframePoseRecord], diagnostics: dict) -> int:
+    """A new pose revision inside the caller's transaction (the SLAM worker adds its own rows to it)."""
+    revision = backends.next_ids(conn, "pose_revision_seq", 1)[0]
+    conn.execute(sa.text("INSERT INTO pose_revisions (revision, created_at, cause, diagnostics) VALUES (:r, :t, :c, :d)"),
+                 {"r": revision, "t": time.time(), "c": cause, "d": json.dumps(diagnostics)})
+    bulk_insert(conn, "pose_revision_agents", {
+        "revision": [revision] * len(agents), "agent_id": [a.agent_id for a in agents],
+        "map_id": [a.map_id for a in agents], **pose_columns("world_odom", [a.T_world_odom for a in agents])})
+    bulk_insert(conn, "keyframe_poses", {
+        "revision": [revision] * len(keyframes), "agent_id": [k.agent_id for k in keyframes],
+        "seq": [k.seq for k in keyframes], **pose_columns("world", [k.T_world_keyframe for k in keyframes])})
+    return revision
 
 
 class _IngestPlan:

@@ -26,6 +26,7 @@ log = logging.getLogger(__name__)
 FINAL_CODES = {grpc.StatusCode.INVALID_ARGUMENT, grpc.StatusCode.ALREADY_EXISTS, grpc.StatusCode.PERMISSION_DENIED,
                grpc.StatusCode.FAILED_PRECONDITION, grpc.StatusCode.OUT_OF_RANGE, grpc.StatusCode.UNAUTHENTICATED}
 CODE_BY_NUMBER = {code.value[0]: code for code in grpc.StatusCode}
+RpcError = grpc.RpcError  # for callers outside the wire layer that report refusals
 
 
 @dataclass(frozen=True)
