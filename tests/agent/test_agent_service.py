@@ -12,7 +12,7 @@ from agent.detectors.sim import SimulatedDetector
 from agent.runner import run
 from agent.sink import MemorySink
 from agent.streaming import GrpcSink, choose_time_offset
-from agent.transforms import TransformsFollower
+from ingest.transforms_client import TransformsFollower
 from graph_store.records import AgentTransformRecord
 from helpers import TOKENS
 from ingest.client import AgentClient
