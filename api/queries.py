@@ -109,12 +109,12 @@ def find_nodes(store, query: NodeQuery, embedder=None) -> FindResult:
     validate(query)
     revision = resolve_revision(store, query.revision, query.at_time)
     with store.read() as conn:
-        answered_at = current_revision(conn) if revision is None else revision
         segment = None
         if query.near_node is not None:
             segment = store_queries.node_shape(conn, query.near_node, revision)
             if segment is None:
-                raise NotFoundError(f"near_node: no node {query.near_node} as of revision {answered_at}")
+                raise NotFoundError(f"near_node: no node {query.near_node} as of revision "
+                                    f"{current_revision(conn) if revision is None else revision}")
         search = store_queries.NodeSearch(
             revision, query.layer, query.label, None, query.box, query.near, query.radius, query.k, segment,
             query.node_distance if segment is not None else None, query.limit)
@@ -122,7 +122,12 @@ def find_nodes(store, query: NodeQuery, embedder=None) -> FindResult:
         if query.text is not None:
             scores = _label_scores(conn, search, query, embedder)
             search = store_queries.NodeSearch(**{**search.__dict__, "labels": tuple(sorted(scores))})
-        rows = store_queries.find_nodes(conn, search)
+        found = store_queries.search_nodes(conn, search)
+        rows = found.rows
+        # a current search reads the graph revision in its own statement (one snapshot, one round trip);
+        # an empty answer does not carry it
+        answered_at = revision if revision is not None else (
+            found.revision if found.revision is not None else current_revision(conn))
     matches = [NodeMatch(r.node, r.distance, scores.get(r.node.label) if query.text is not None else None) for r in rows]
     if query.text is not None and query.near is None and segment is None:
         matches.sort(key=lambda m: (-m.text_score, m.node.node_id))  # best text match first

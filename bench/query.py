@@ -3,10 +3,13 @@
 A 5 km x 5 km city of 250k static objects (20 labels), each re-versioned in 4 passes (1M versions, 1000 graph
 revisions, one event per version), written with the store's bulk paths (Arrow on DuckDB, COPY on PostgreSQL)
 in the order the builder writes them: pass by pass, each pass in street order (vehicles map as they drive).
+Passes 1-3 are bulk-loaded into the tables (then ``Store.rebuild_current_nodes``); the last pass goes through the
+store's revision writer (which maintains ``graph_current_nodes``), then ``Store.compact_current_nodes`` re-clusters
+it, as the ingest writer does when idle; the radius query is timed before and after that compaction.
 Each query runs at random centres; p50/p99 of the library call api.queries.find_nodes / node_history.
 The alternative measured in the same run is the naive plan a user would write on the views:
 ``SELECT ... FROM objects[_history] WHERE ST_Distance(geom, ST_Point(x, y)) <= 50`` (geometry built per row,
-no index, no zone-map pruning); on DuckDB also our query on a shuffled (random-order) table.
+no index, no zone-map pruning).
 
     .venv/bin/python -m bench.query [--versions 1000000] [--queries 200] [--backends duckdb,postgresql]
 """
@@ -71,29 +74,38 @@ def city(n_versions: int, shuffle: bool, seed: int = 0) -> dict:
     return {"n_nodes": n_nodes, "n_revisions": n_rev, "labels": label_idx, "versions": versions}
 
 
-def load(store, data: dict) -> float:
+def load(store, data: dict) -> dict:
+    """Passes 1..3 bulk-loaded into the tables (the history), then ``Store.rebuild_current_nodes``; the last pass
+    (250 revisions of 1,000 retransforms) through the store's revision writer, which keeps graph_current_nodes
+    exact as it goes; then ``Store.compact_current_nodes`` (what the ingest writer runs when idle). Returns the
+    seconds of each step."""
     t0 = time.perf_counter()
     v = data["versions"]
-    n, n_nodes = len(v["node_id"]), data["n_nodes"]
+    n_nodes = data["n_nodes"]
+    history = v["version"] < PASSES  # passes 1..3; the last of them is current until pass 4 is written
+    h = {k: a[history] for k, a in v.items()}
+    n = int(history.sum())
+    history_revisions = (PASSES - 1) * REVISIONS_PER_PASS
     now = time.time()
     with store.write() as conn:
-        revs = np.arange(1, data["n_revisions"] + 1)
+        revs = np.arange(1, history_revisions + 1)
         bulk_insert(conn, "graph_revisions", {"revision": revs.tolist(), "created_at": (now - 1e4 + revs).tolist(),
                                               "cause_kind": ["pose_revision"] * len(revs),
                                               "cause_ref": [""] * len(revs), "pose_revision": [None] * len(revs)})
         bulk_insert(conn, "graph_nodes", {"node_id": np.arange(1, n_nodes + 1).tolist(), "layer": ["static"] * n_nodes,
                                           "kind": np.array(LABELS, dtype=object)[data["labels"]].tolist(),
                                           "created_revision": (np.arange(n_nodes) * REVISIONS_PER_PASS // n_nodes + 1).tolist()})
-        valid_to = [None if t == 0 else int(t) for t in v["valid_to"]]
+        valid_to = [None if t == 0 or f > history_revisions - REVISIONS_PER_PASS else int(t)
+                    for f, t in zip(h["valid_from"], h["valid_to"])]
         bulk_insert(conn, "graph_node_versions", {
-            "node_id": v["node_id"].tolist(), "version": v["version"].tolist(), "valid_from": v["valid_from"].tolist(),
-            "valid_to": valid_to, "label": v["label"].tolist(), "x": v["x"].tolist(), "y": v["y"].tolist(),
-            "z": v["z"].tolist(), "attributes": ["{}"] * n})
+            "node_id": h["node_id"].tolist(), "version": h["version"].tolist(), "valid_from": h["valid_from"].tolist(),
+            "valid_to": valid_to, "label": h["label"].tolist(), "x": h["x"].tolist(), "y": h["y"].tolist(),
+            "z": h["z"].tolist(), "attributes": ["{}"] * n})
         # one event per version (create for version 1, retransform after), in revision order like the writer
-        order = np.argsort(v["valid_from"], kind="stable")
+        order = np.argsort(h["valid_from"], kind="stable")
         event_id = np.arange(1, n + 1)
-        events = {"event_id": event_id.tolist(), "revision": v["valid_from"][order].tolist(),
-                  "kind": np.where(v["version"][order] == 1, "create", "retransform").tolist(),
+        events = {"event_id": event_id.tolist(), "revision": h["valid_from"][order].tolist(),
+                  "kind": np.where(h["version"][order] == 1, "create", "retransform").tolist(),
                   "cause_kind": ["pose_revision"] * n, "cause_ref": [""] * n, "created_at": [now] * n,
                   "details": ["{}"] * n}
         if store.dialect == "duckdb":
@@ -102,12 +114,41 @@ def load(store, data: dict) -> float:
             bulk_insert(conn, "graph_events", events, extra_sql={"row_hash": EVENT_ROW_HASH_SQL})
         else:
             bulk_insert(conn, "graph_events", events)
-        bulk_insert(conn, "graph_event_nodes", {"event_id": event_id.tolist(), "node_id": v["node_id"][order].tolist(),
+        bulk_insert(conn, "graph_event_nodes", {"event_id": event_id.tolist(), "node_id": h["node_id"][order].tolist(),
                                                 "role": ["subject"] * n})
+        # the sequences the revision writer draws from continue after the bulk-loaded ids
+        for sequence, last in (("graph_revision_seq", history_revisions), ("graph_node_id_seq", n_nodes),
+                               ("graph_event_id_seq", n)):
+            if store.dialect == "duckdb":
+                conn.exec_driver_sql(f"SELECT max(nextval('{sequence}')) FROM range({last})")
+            else:
+                conn.exec_driver_sql(f"SELECT setval('{sequence}', {last})")
+    t_bulk = time.perf_counter()
+    store.rebuild_current_nodes()
+    t_rebuild = time.perf_counter()
+    last = ~history
+    node_id, valid_from, x, y = v["node_id"][last], v["valid_from"][last], v["x"][last], v["y"][last]
+    for revision in range(history_revisions + 1, history_revisions + REVISIONS_PER_PASS + 1):
+        pick = np.nonzero(valid_from == revision)[0]
+        with store.graph_revision("pose_revision", f"bench pass {PASSES}") as g:
+            g.prefetch(node_id[pick].tolist())
+            for i in pick:
+                g.retransform_node(int(node_id[i]), position=(float(x[i]), float(y[i]), 1.0))
+        assert g.revision == revision, (g.revision, revision)
+    t_writer = time.perf_counter()
     if store.dialect == "postgresql":
         with store.write() as conn:
             conn.exec_driver_sql("ANALYZE")
-    return time.perf_counter() - t0
+    tail = store.current_nodes_tail()
+    times = {"bulk_s": t_bulk - t0, "rebuild_current_s": t_rebuild - t_bulk, "writer_pass_s": t_writer - t_rebuild,
+             "tail_rows_before_compaction": tail[0]}
+    return times
+
+
+def compact(store) -> dict:
+    t0 = time.perf_counter()
+    rows = store.compact_current_nodes()
+    return {"compact_s": time.perf_counter() - t0, "compacted_rows": rows}
 
 
 def percentiles(times: list[float], cpu: list[float]) -> dict:
@@ -183,19 +224,14 @@ def run_backend(backend: str, n_versions: int, n_queries: int) -> dict:
             upgrade_to_head(url)
             data = city(n_versions, shuffle=False)
             with open_store(url) as store:
-                load_s = load(store, data)
-                result = {"backend": backend, "versions": n_versions, "load_s": load_s,
-                          **measure(store, n_queries, data["n_nodes"])}
-            if backend == "duckdb":  # the same query on a random-order table: what the layout buys
-                shuffled = f"duckdb:///{tmp}/shuffled.duckdb"
-                upgrade_to_head(shuffled)
-                with open_store(shuffled) as store:
-                    load(store, city(n_versions, shuffle=True))
-                    result["shuffled_layout_radius_50m"] = timed(
-                        lambda c: find_nodes(store, NodeQuery(near=c, radius=50)),
-                        [(tuple(c),) for c in np.random.default_rng(1).uniform(100, CITY_M - 100, (n_queries, 2))])
-                result["radius_50m_speedup_vs_shuffled"] = (result["shuffled_layout_radius_50m"]["p50_ms"] /
-                                                            result["radius_50m"]["p50_ms"])
+                result = {"backend": backend, "versions": n_versions, **load(store, data)}
+                centres = [(tuple(c),) for c in np.random.default_rng(2).uniform(100, CITY_M - 100, (50, 2))]
+                # the last pass as the writer left it: its rows appended in the order they were written
+                result["radius_50m_before_compaction"] = timed(
+                    lambda c: find_nodes(store, NodeQuery(near=c, radius=50)), centres)
+                result.update(compact(store))
+                result["load_s"] = sum(result[k] for k in ("bulk_s", "rebuild_current_s", "writer_pass_s", "compact_s"))
+                result.update(measure(store, n_queries, data["n_nodes"]))
             return result
         finally:
             if admin is not None:
@@ -204,15 +240,17 @@ def run_backend(backend: str, n_versions: int, n_queries: int) -> dict:
 
 
 def report(r: dict) -> str:
-    lines = [f"{r['backend']}: {r['versions']:,} versions loaded in {r['load_s']:.1f} s; "
+    lines = [f"{r['backend']}: {r['versions']:,} versions loaded in {r['load_s']:.1f} s (bulk {r['bulk_s']:.1f} s, "
+             f"rebuild of graph_current_nodes {r['rebuild_current_s']:.1f} s, last pass through the revision writer "
+             f"{r['writer_pass_s']:.1f} s, compaction of {r['compacted_rows']:,} rows {r['compact_s']:.1f} s); "
              f"{r['results_per_radius_query']} nodes in a 50 m radius"]
     for key in ("radius_50m", "radius_50m_text", "as_of_radius_50m", "node_history", "naive_view_radius_50m",
-                "naive_view_as_of_radius_50m", "shuffled_layout_radius_50m"):
+                "naive_view_as_of_radius_50m", "radius_50m_before_compaction"):
         if key in r:
             lines.append(f"  {key:32s} p50 {r[key]['p50_ms']:8.2f} ms   p99 {r[key]['p99_ms']:8.2f} ms   "
                          f"(cpu p50 {r[key].get('cpu_p50_ms', float('nan')):7.2f} ms, "
                          f"p99 {r[key].get('cpu_p99_ms', float('nan')):7.2f} ms)")
-    for key in ("radius_50m_speedup_vs_naive", "as_of_radius_50m_speedup_vs_naive", "radius_50m_speedup_vs_shuffled"):
+    for key in ("radius_50m_speedup_vs_naive", "as_of_radius_50m_speedup_vs_naive"):
         if key in r:
             lines.append(f"  {key:32s} x{r[key]:.1f}")
     return "\n".join(lines)

@@ -6,7 +6,7 @@ import sqlalchemy as sa
 KNOWN_TABLES = frozenset({
     "agents", "keyframes", "observation_batches", "observations", "pose_revisions", "pose_revision_agents",
     "keyframe_poses", "graph_revisions", "graph_nodes", "graph_node_versions", "graph_edges", "graph_events",
-    "graph_event_nodes",
+    "graph_event_nodes", "graph_current_nodes",
 })
 
 # Mirrors migrations/versions/0001_initial.py (the CHECK constraint there verifies it).

@@ -1,17 +1,21 @@
 """Store-level reads behind the query API: node search with spatial / semantic / as-of filters pushed into SQL.
 
-Each spatial filter becomes a bounding-box prefilter the database can answer from its layout (PostGIS: a GiST
-index on ST_Point(x, y), see migrations 0001 and 0004; DuckDB: min/max zone maps of x and y) plus an exact
-test on the 2D (x, y) distance. Distances are planar metres in the world frame, z is ignored.
+Current searches read graph_current_nodes (migration 0005, kept exact by the revision writer: see
+graph_store/current_nodes.py), as-of searches graph_node_versions. Each spatial filter becomes a bounding-box
+prefilter the database can answer from its layout (PostGIS: a GiST index on ST_Point(x, y), migrations 0004 and
+0005; DuckDB: min/max zone maps of x and y, the current table in Hilbert order) plus an exact test on the 2D
+(x, y) distance. Distances are planar metres in the world frame, z is ignored.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import sqlalchemy as sa
 
-from graph_store.records import NodeVersion
-from graph_store.scene_reads import _open_as_of, row_to_version
+from graph_store.columns import BOX_FIELDS
+from graph_store.records import Box3, NodeVersion
+from graph_store.scene_reads import _json
 
 Point2 = tuple[float, float]
 
@@ -56,15 +60,19 @@ def _envelope(dialect: str, name: str, box: tuple[float, float, float, float], p
 
 
 def _where(search: NodeSearch, dialect: str, params: dict) -> tuple[list[str], str | None]:
-    """SQL conditions and the distance expression (None when there is no reference point or shape)."""
+    """SQL conditions on ``v`` and the distance expression (None when there is no reference point or shape).
+    ``v`` is graph_current_nodes for current searches (revision None), else graph_node_versions."""
     if search.revision is None:
-        where = ["v.valid_to IS NULL"]
+        where = []  # every row of graph_current_nodes is current
+        if search.layer is not None:  # the current table carries the layer: no join, no semi-join
+            where.append("v.layer = :layer")
+            params["layer"] = search.layer
     else:
         where = ["v.valid_from <= :rev", "(v.valid_to IS NULL OR v.valid_to > :rev)"]
         params["rev"] = search.revision
-    if search.layer is not None:  # a semi-join: no join with graph_nodes unless the layer is asked for
-        where.append("v.node_id IN (SELECT n.node_id FROM graph_nodes n WHERE n.layer = :layer)")
-        params["layer"] = search.layer
+        if search.layer is not None:  # a semi-join: no join with graph_nodes unless the layer is asked for
+            where.append("v.node_id IN (SELECT n.node_id FROM graph_nodes n WHERE n.layer = :layer)")
+            params["layer"] = search.layer
     if search.label is not None:
         where.append("v.label = :label")
         params["label"] = search.label
@@ -96,7 +104,36 @@ def _where(search: NodeSearch, dialect: str, params: dict) -> tuple[list[str], s
     return where, distance
 
 
-def find_nodes(conn: sa.Connection, search: NodeSearch) -> list[NodeRow]:
+def _from(search: NodeSearch) -> str:
+    return "graph_current_nodes v" if search.revision is None else "graph_node_versions v"
+
+
+_BOX = ", ".join(f"v.{n}" for n in BOX_FIELDS)
+# current rows: layer and kind are in the table; the graph revision comes with the rows (one statement, one
+# snapshot); NULL AS valid_to: every row is current
+_CURRENT_SELECT = ("SELECT v.node_id, v.version, v.valid_from, NULL AS valid_to, v.layer, v.kind, v.label, v.x, v.y, "
+                   f"v.z, {_BOX}, v.attributes, "
+                   "(SELECT coalesce(max(revision), 0) FROM graph_revisions) AS answered_at")
+_AS_OF_SELECT = ("SELECT v.node_id, v.version, v.valid_from, v.valid_to, NULL AS layer, NULL AS kind, v.label, v.x, "
+                 f"v.y, v.z, {_BOX}, v.attributes, NULL AS answered_at")
+
+
+@lru_cache(maxsize=256)
+def _text(sql: str) -> sa.TextClause:
+    """Parsed once per distinct statement (the same query shape repeats with new parameter values)."""
+    return sa.text(sql)
+
+
+@dataclass(frozen=True)
+class SearchResult:
+    revision: int | None  # the graph revision a current search saw (None for as-of searches, or no rows)
+    rows: list[NodeRow]
+
+
+def search_nodes(conn: sa.Connection, search: NodeSearch) -> SearchResult:
+    """The matching nodes in ONE statement for current searches (graph_current_nodes carries layer and kind, and
+    the current graph revision is read in the same statement); as-of searches read graph_node_versions and then
+    the layers and kinds of the result nodes by primary key."""
     params: dict = {}
     where, distance = _where(search, conn.dialect.name, params)
     order = "v.node_id"
@@ -107,14 +144,48 @@ def find_nodes(conn: sa.Connection, search: NodeSearch) -> list[NodeRow]:
     elif distance is not None:
         order = f"{distance}, v.node_id"
     limit = min(search.limit, search.k) if search.k is not None else search.limit
-    params["lim"] = limit
-    dist_col = f", {distance} AS query_distance" if distance else ""
-    sql = (f"SELECT v.*{dist_col} FROM graph_node_versions v "
-           f"WHERE {' AND '.join(where)} ORDER BY {order} LIMIT :lim")
-    rows = conn.execute(sa.text(sql), params).all()
-    kinds = _layers_and_kinds(conn, [r.node_id for r in rows])
-    return [NodeRow(_open_as_of(row_to_version(_with_kind(r, kinds)), search.revision),
-                    float(r.query_distance) if distance else None) for r in rows]
+    select = _CURRENT_SELECT if search.revision is None else _AS_OF_SELECT
+    dist_col = f", {distance} AS query_distance" if distance else ", NULL AS query_distance"
+    where_sql = f" WHERE {' AND '.join(where)}" if where else ""
+    base = f"{select}{dist_col} FROM {_from(search)}{where_sql}"
+    rows = None
+    if search.k is None:
+        # Filters select few rows: fetch up to limit + 1 unordered and sort them here, by the same keys
+        # (the distance the database computed, then node id); a sort of every column in DuckDB cost ~0.4 ms
+        # of a 3 ms query. Only when the limit truncates does the database order (and cut) the rows.
+        params["lim"] = limit + 1
+        rows = conn.execute(_text(f"{base} LIMIT :lim"), params).all()
+        if len(rows) <= limit:
+            rows.sort(key=(lambda r: (r[_DISTANCE], r[0])) if distance else (lambda r: r[0]))
+        else:
+            rows = None
+    if rows is None:
+        params["lim"] = limit
+        rows = conn.execute(_text(f"{base} ORDER BY {order} LIMIT :lim"), params).all()
+    if search.revision is None:
+        return SearchResult(rows[0][_ANSWERED_AT] if rows else None, [_node_row(r, None) for r in rows])
+    kinds = _layers_and_kinds(conn, [r[0] for r in rows])
+    return SearchResult(None, [_node_row(r, search.revision, kinds) for r in rows])
+
+
+def find_nodes(conn: sa.Connection, search: NodeSearch) -> list[NodeRow]:
+    return search_nodes(conn, search).rows
+
+
+_ANSWERED_AT, _DISTANCE = 21, 22  # positions in the select lists above
+
+
+def _node_row(r, revision: int | None, kinds: dict[int, tuple[str, str]] | None = None) -> NodeRow:
+    """A result tuple (the column order of _CURRENT_SELECT / _AS_OF_SELECT) as a NodeRow, without per-column
+    name lookups; as of ``revision`` a version that ends later was current (its end is not part of the answer)."""
+    node_id, version, valid_from, valid_to = r[0], r[1], r[2], r[3]
+    layer, kind = (r[4], r[5]) if kinds is None else kinds[node_id]
+    if revision is not None and valid_to is not None and valid_to > revision:
+        valid_to = None
+    box = None if r[10] is None else Box3((r[10], r[11], r[12]), (r[13], r[14], r[15]), (r[16], r[17], r[18], r[19]))
+    distance = r[_DISTANCE]
+    return NodeRow(NodeVersion(node_id, layer, kind, version, valid_from, valid_to, r[6], (r[7], r[8], r[9]), box,
+                               _json(r[20])), None if distance is None else float(distance))
 
 
 def _layers_and_kinds(conn: sa.Connection, node_ids: list[int]) -> dict[int, tuple[str, str]]:
@@ -126,25 +197,13 @@ def _layers_and_kinds(conn: sa.Connection, node_ids: list[int]) -> dict[int, tup
     return {r.node_id: (r.layer, r.kind) for r in rows}
 
 
-class _RowWithKind:
-    """A result row plus its node's layer and kind, readable like a SQLAlchemy row by row_to_version."""
-
-    def __init__(self, mapping: dict):
-        self._mapping = mapping
-
-
-def _with_kind(row, kinds: dict[int, tuple[str, str]]) -> _RowWithKind:
-    layer, kind = kinds[row.node_id]
-    return _RowWithKind({**row._mapping, "layer": layer, "kind": kind})
-
-
 def distinct_labels(conn: sa.Connection, search: NodeSearch) -> list[str]:
     """The labels among the nodes matching ``search`` (its label/k/limit ignored): what the text filter scores."""
     params: dict = {}
     where, _ = _where(NodeSearch(search.revision, search.layer, None, None, search.box, search.center, search.radius,
                                  None, search.segment, search.segment_distance), conn.dialect.name, params)
-    rows = conn.execute(sa.text(f"SELECT DISTINCT v.label FROM graph_node_versions v WHERE {' AND '.join(where)}"),
-                        params).all()
+    where_sql = f" WHERE {' AND '.join(where)}" if where else ""
+    rows = conn.execute(sa.text(f"SELECT DISTINCT v.label FROM {_from(search)}{where_sql}"), params).all()
     return sorted(r.label for r in rows)
 
 

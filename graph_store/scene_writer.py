@@ -11,7 +11,7 @@ from dataclasses import dataclass, replace
 
 import sqlalchemy as sa
 
-from graph_store import backends
+from graph_store import backends, current_nodes
 from graph_store.bulk import bulk_insert
 from graph_store.columns import box_columns
 from graph_store.records import Box3
@@ -192,13 +192,18 @@ class GraphRevisionWriter:
                               .bindparams(sa.bindparam("ids", expanding=True)), {"r": self.revision, "ids": node_ids})
 
     def _insert_versions(self) -> None:
+        """The new versions, and the same rows (with layer and kind) in graph_current_nodes, whose rows of every
+        node this revision ends (updated, merged away, deleted) are replaced in the same transaction."""
         ids = sorted(n for n in self._staged if n in self._created or (n in self._closed and n not in self._deleted))
         staged = [self._staged[n] for n in ids]
-        bulk_insert(self.conn, "graph_node_versions", {
+        rows = {
             "node_id": ids, "version": [s.version for s in staged], "valid_from": [self.revision] * len(ids),
             "label": [s.label for s in staged], "x": [s.position[0] for s in staged],
             "y": [s.position[1] for s in staged], "z": [s.position[2] for s in staged],
-            **box_columns([s.box for s in staged]), "attributes": [json.dumps(s.attributes) for s in staged]})
+            **box_columns([s.box for s in staged]), "attributes": [json.dumps(s.attributes) for s in staged]}
+        bulk_insert(self.conn, "graph_node_versions", rows)
+        current_nodes.replace(self.conn, sorted(self._closed), {
+            **rows, "layer": [s.layer for s in staged], "kind": [s.kind for s in staged]})
 
     def _write_edges(self) -> None:
         removed, deleted = sorted(self._removed_edges), sorted(self._deleted)

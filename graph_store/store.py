@@ -8,6 +8,7 @@ single writers of their tables (DuckDB allows one writing process anyway).
 from __future__ import annotations
 
 import json
+import logging
 import threading
 import time
 from collections.abc import Iterable, Sequence
@@ -25,9 +26,12 @@ from graph_store.records import (
     AgentRecord, AgentTransformRecord, KeyframePoseRecord, KeyframeRecord, ObservationBatchRecord,
     PoseRevisionRecord, WriteOutcome, WriteStatus,
 )
-from graph_store import scene_reads
+from graph_store import current_nodes, scene_reads
 from graph_store.scene_writer import GraphRevisionWriter
 from urbansg.errors import NotFoundError, StoreError
+
+log = logging.getLogger(__name__)
+
 
 def _expanding(name: str) -> sa.BindParameter:
     return sa.bindparam(name, expanding=True)
@@ -76,6 +80,43 @@ class Store:
         with self.write() as conn:
             conn.exec_driver_sql("CHECKPOINT")
         return True
+
+    def compact_current_nodes(self, force: bool = False) -> int:
+        """Re-cluster ``graph_current_nodes`` in Hilbert order of (x, y) (DuckDB; see graph_store/current_nodes.py)
+        when its unclustered tail has grown (or always with ``force``), in one transaction, then checkpoint so
+        the rewritten row groups replace the old ones on disk. Returns the rows rewritten (0: nothing to do, or
+        PostgreSQL, whose GiST index does not need it). Only speed depends on it, never an answer."""
+        if self.dialect != "duckdb":
+            return 0
+        with self.write() as conn:
+            if not (force or current_nodes.needs_compaction(conn)):
+                return 0
+            n = current_nodes.compact(conn)
+        self._checkpoint_now()
+        return n
+
+    def _checkpoint_now(self) -> None:
+        """Best effort: DuckDB refuses to checkpoint while another write transaction is open (it checkpoints by
+        itself later); the rewrite itself is committed either way."""
+        try:
+            with self.write() as conn:
+                conn.exec_driver_sql("CHECKPOINT")
+        except sa.exc.OperationalError as exc:
+            log.info("checkpoint after rewriting graph_current_nodes deferred: %s", str(exc).splitlines()[0])
+
+    def rebuild_current_nodes(self) -> int:
+        """Rebuild ``graph_current_nodes`` from the current versions (one transaction), e.g. after versions were
+        bulk-loaded by other means than the revision writer; then checkpoint (DuckDB). Returns the rows."""
+        with self.write() as conn:
+            n = current_nodes.rebuild(conn)
+        if self.dialect == "duckdb":
+            self._checkpoint_now()
+        return n
+
+    def current_nodes_tail(self) -> tuple[int, int]:
+        """(rows of graph_current_nodes written since it was last clustered, all its rows)."""
+        with self.read() as conn:
+            return current_nodes.tail_rows(conn)
 
     # -- agents ------------------------------------------------------------------------------
     def register_agent(self, agent_id: str, description: str = "") -> AgentRecord:

@@ -79,6 +79,11 @@ class IngestWriter:
 
     def _checkpoint(self) -> None:
         try:
+            # re-cluster the current scene graph when its unclustered tail has grown (DuckDB; a no-op otherwise)
+            self.store.compact_current_nodes()
+        except Exception:  # noqa: BLE001 - only query speed depends on it: retried at the next idle moment
+            log.exception("idle compaction of graph_current_nodes failed")
+        try:
             self.store.checkpoint()
         except Exception:  # noqa: BLE001 - a failed checkpoint is retried at the next idle moment
             log.exception("idle checkpoint failed")

@@ -39,6 +39,27 @@ def db_current(db: Optional[str] = typer.Option(None, help="store URL (default: 
     typer.echo(f"current: {current_revision(url)}  head: {head_revision()}")
 
 
+@db_app.command("compact")
+def db_compact(db: Optional[str] = typer.Option(None, help="store URL (default: URBANSG_DB)"),
+               rebuild: bool = typer.Option(False, help="rebuild graph_current_nodes from the current versions first")
+               ) -> None:
+    """Re-cluster the current scene graph (graph_current_nodes) in Hilbert order: DuckDB's spatial queries skip
+    storage by it; the server does this by itself when idle. PostgreSQL needs none (GiST index)."""
+    from graph_store import open_store
+
+    url = load_settings(db=db).db
+    with open_store(url) as store:
+        rebuilt = store.rebuild_current_nodes() if rebuild else None
+        tail, total = store.current_nodes_tail()
+        rows = store.compact_current_nodes(force=True)
+    if rebuilt is not None:
+        typer.echo(f"rebuilt graph_current_nodes from the current versions: {rebuilt} rows")
+    if store.dialect == "duckdb":
+        typer.echo(f"compacted graph_current_nodes: {rows} rows in Hilbert order ({tail} were unclustered)")
+    else:
+        typer.echo(f"graph_current_nodes: {total} rows; PostgreSQL answers from its GiST index, nothing to compact")
+
+
 @app.command("serve")
 def serve_cmd(
     db: Optional[str] = typer.Option(None, help="store URL (default: URBANSG_DB)"),
