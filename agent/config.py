@@ -29,7 +29,7 @@ class OdometryConfig(BaseModel):
     local_map_horizon: int = Field(30, description="local map: voxels not refreshed by the last this-many scans are dropped")
     vgicp_voxel_m: float = Field(1.0, description="VGICP voxel size")
     voxel_size_m: float = Field(0.5, description="registration grid: the preprocessed voxels are averaged again on this coarser grid before covariances and GICP (0: register the preprocessing grid itself, the previous pipeline). Fragile: 0.5 m diverged on one simulated Oxford route where 0.3 m tracked (1.0 %), and 0.3 m diverged on the procedural demo route where 0.5 m tracks")
-    num_neighbors: int = Field(20, description="neighbours for covariance estimation (10 sees one LiDAR ring on the ground: line-like covariances that pull towards zero motion)")
+    num_neighbors: int = Field(14, description="neighbours for covariance estimation on the registration grid: 20 on the 0.5 m grid spans ~2 m and rounds off walls and corners (1 km Oxford route: 2.6 deg heading error, 1.84 % drift; 14: 0.85 %); on the 0.2 m grid 10 sees one LiDAR ring on the ground (line-like covariances that pull towards zero motion), so use 20 there")
     max_correspondence_m: float = Field(1.0, description="GICP correspondence gate")
     max_iterations: int = Field(30, description="GICP iterations")
     num_threads: int = Field(1, description="small_gicp threads (1: perception runs on the other core; 2 threads cost ~1.5x the CPU for the same work on this shared 2-core machine)")
@@ -41,6 +41,12 @@ class OdometryConfig(BaseModel):
     max_correction_m: float = Field(1.5, description="a result further than this from the prediction = failed frame")
     max_correction_rad: float = Field(0.3, description="... or rotated further than this")
     retarget_after_failures: int = Field(3, description="consecutive failures after which the current scan becomes the target")
+    # robustness (see agent/odometry.py): a wide retry when the registration lost track, and the prediction
+    # along directions the scene does not constrain
+    lost_inlier_fraction: float = Field(0.7, description="an inlier ratio below this fraction of the recent median means the registration lost track: retry wide")
+    wide_voxel_m: float = Field(1.0, description="wide retry: register on this coarse grid first ...")
+    wide_correspondence_m: float = Field(3.0, description="... with this correspondence gate, then refine on the registration grid (0: no retry)")
+    degenerate_eigenvalue: float = Field(10.0, description="Hessian eigen-directions weaker than this per inlier keep the constant-velocity prediction (0: off); measured on the 0.5 m grid: simulated street canyon 0.9-2.6, simulated streets 30-80, KITTI 07 20-36, KITTI 09 8-10 (its last frames keep the prediction along x: 4.2 cm last-frame error instead of 3.5)")
 
 
 class KeyframeConfig(BaseModel):

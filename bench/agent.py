@@ -53,7 +53,8 @@ def previous_config() -> AgentConfig:
     GICP on the 0.2 m voxels (the outlier k-d tree reused for covariances), perception after odometry,
     2 small_gicp threads."""
     return AgentConfig(preprocess=PreprocessConfig(lazy_outliers=False, num_threads=2),
-                       odometry=OdometryConfig(voxel_size_m=0.0, num_threads=2),
+                       odometry=OdometryConfig(voxel_size_m=0.0, num_neighbors=20, num_threads=2, wide_correspondence_m=0.0,
+                                               degenerate_eigenvalue=0.0),
                        perception=PerceptionConfig(worker_thread=False))
 
 

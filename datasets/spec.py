@@ -6,7 +6,7 @@
   robotcar:PATH                                   Oxford Radar RobotCar session folder
 
 Sim query keys (and keyword options, which win): seed, agents, frames, cameras, width, height, hfov,
-speed, stagger, blocks, nthreads, trajectory (TUM file; repeatable as a list).
+speed, corner_accel, stagger, blocks, nthreads, trajectory (TUM file; repeatable as a list).
 """
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ from urllib.parse import parse_qsl
 from datasets.base import DatasetError, FrameSource
 
 _INT_KEYS = {"seed", "agents", "frames", "cameras", "width", "height", "blocks", "nthreads"}
-_FLOAT_KEYS = {"hfov", "speed", "stagger"}
+_FLOAT_KEYS = {"hfov", "speed", "stagger", "corner_accel"}
 
 
 @dataclass(frozen=True)
@@ -81,7 +81,8 @@ def build_simulation(spec: str, **opts):
         seed=seed, agents=int(o.get("agents", 3)), frames=int(o.get("frames", 50)), cameras=int(o.get("cameras", 4)),
         camera_width=int(o.get("width", 640)), camera_height=int(o.get("height", 360)),
         camera_hfov_deg=float(o.get("hfov", 90.0)), speed=float(o.get("speed", 8.0)),
-        stagger_s=float(o.get("stagger", 3.0)), trajectories=tuple(o.get("trajectories", ())),
+        stagger_s=float(o.get("stagger", 3.0)), corner_accel=float(o.get("corner_accel", 3.0)),
+        trajectories=tuple(o.get("trajectories", ())),
         nthreads=int(o.get("nthreads", 0)),
     )
     return Simulation(world, config)

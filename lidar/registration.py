@@ -56,6 +56,10 @@ class RegistrationResult:
     inlier_ratio: float  # num_inliers / source points
     error: float  # the optimiser's final cost (sum over inliers)
     fitness: float  # mean squared distance of source points to their nearest target point within the gate
+    hessian: np.ndarray = field(default_factory=lambda: np.zeros((6, 6)), compare=False, repr=False)
+    # 6x6 Gauss-Newton Hessian at the solution, for a right perturbation T_target_source @ exp([w, v]) in the
+    # source frame (rotation first, as small_gicp orders it): its weak eigen-directions are what the scene
+    # does not constrain (e.g. travel along a corridor)
 
 
 def prepare_scan(points: np.ndarray, config: RegistrationConfig = RegistrationConfig()) -> PreparedScan:
@@ -104,7 +108,8 @@ def register(target: PreparedScan, source: PreparedScan, T_target_source_init: n
     T = np.asarray(result.T_target_source, dtype=np.float64)
     return RegistrationResult(T, bool(result.converged), int(result.iterations), int(result.num_inliers),
                               result.num_inliers / max(len(source), 1), float(result.error),
-                              fitness_score(target, source, T, fitness_gate) if fitness_gate is not None else float("nan"))
+                              fitness_score(target, source, T, fitness_gate) if fitness_gate is not None else float("nan"),
+                              np.array(result.H, dtype=np.float64))
 
 
 def register_to_voxel_map(voxel_map: small_gicp.GaussianVoxelMap, source: PreparedScan,
@@ -118,7 +123,7 @@ def register_to_voxel_map(voxel_map: small_gicp.GaussianVoxelMap, source: Prepar
                               num_threads=config.num_threads, max_iterations=config.max_iterations)
     return RegistrationResult(np.array(result.T_target_source, dtype=np.float64), bool(result.converged),
                               int(result.iterations), int(result.num_inliers), result.num_inliers / max(len(source), 1),
-                              float(result.error), float("nan"))
+                              float(result.error), float("nan"), np.array(result.H, dtype=np.float64))
 
 
 def fitness_score(target: PreparedScan, source: PreparedScan, T_target_source: np.ndarray, gate: float = 5.0) -> float:

@@ -5,6 +5,7 @@ Vehicle frame: x forward, y left, z up, origin on the ground under the rear axle
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import networkx as nx
 import numpy as np
@@ -30,12 +31,17 @@ def plan_route(graph: nx.Graph, waypoints: list) -> list:
 
 @dataclass(frozen=True)
 class GraphRoute:
-    """Drive along a node path in the driving-side lane at constant speed, from t_start."""
+    """Drive along a node path in the driving-side lane from t_start: at ``speed`` on the straights, slower
+    through corners so the lateral acceleration stays within ``max_lateral_accel`` (a car does not take a
+    junction at 8 m/s: 90 degrees in 5 m at that speed is 13 m/s^2 and 150 degrees/s), braking and
+    accelerating at up to ``max_longitudinal_accel``."""
 
     nodes: tuple
     lane: Polyline
     speed: float
     t_start: float
+    max_lateral_accel: float = 3.0  # m/s^2 (comfortable urban driving)
+    max_longitudinal_accel: float = 2.0  # m/s^2
 
     @classmethod
     def from_nodes(cls, graph: nx.Graph, nodes: list, drive_side: str, speed: float = 8.0, t_start: float = 0.0):
@@ -43,12 +49,34 @@ class GraphRoute:
         width = float(np.median([graph.edges[a, b]["width"] for a, b in zip(nodes[:-1], nodes[1:])]))
         return cls(tuple(nodes), Polyline(centre).offset(lane_offset(width, drive_side)), speed, t_start)
 
+    @cached_property
+    def _timing(self) -> tuple[np.ndarray, np.ndarray]:
+        """(arc length, time since t_start) samples of the speed profile."""
+        ds = 0.25
+        s = np.append(np.arange(0.0, self.lane.length, ds), self.lane.length)
+        turn = np.abs(np.angle(np.exp(1j * np.diff(self.lane.heading(s)))))
+        curvature = np.maximum(np.append(turn, 0.0), np.append(0.0, turn)) / ds  # heading change per metre
+        v = np.minimum(self.speed, np.sqrt(self.max_lateral_accel / np.maximum(curvature, 1e-9)))
+        step = np.diff(s)
+        for i in range(1, len(v)):  # accelerate out of corners
+            v[i] = min(v[i], np.sqrt(v[i - 1] ** 2 + 2 * self.max_longitudinal_accel * step[i - 1]))
+        for i in range(len(v) - 2, -1, -1):  # brake before them
+            v[i] = min(v[i], np.sqrt(v[i + 1] ** 2 + 2 * self.max_longitudinal_accel * step[i]))
+        t = np.concatenate([[0.0], np.cumsum(step / (0.5 * (v[:-1] + v[1:])))])
+        return s, t
+
     @property
     def duration(self) -> float:
-        return self.lane.length / self.speed
+        return float(self._timing[1][-1])
+
+    def time_at(self, s: float) -> float:
+        """Absolute time at which the vehicle is ``s`` metres along its lane."""
+        arc, t = self._timing
+        return self.t_start + float(np.interp(s, arc, t))
 
     def T_world_vehicle(self, t: float) -> np.ndarray:
-        s = self.speed * (t - self.t_start)
+        arc, times = self._timing
+        s = float(np.interp(t - self.t_start, times, arc))  # waits at the start before t_start, stops at the end
         x, y = self.lane.at(s)
         return pose_2d(x, y, 0.0, float(self.lane.heading(s)))
 

@@ -1,7 +1,7 @@
 """A multi-agent simulation: world, routes, LiDAR, cameras and detector -> Frames per agent."""
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Iterator
 
 import numpy as np
@@ -29,7 +29,8 @@ class SimConfig:
     camera_height: int = 360
     camera_hfov_deg: float = 90.0
     detector: DetectorParams = field(default_factory=DetectorParams)
-    speed: float = 8.0  # m/s along planned routes
+    speed: float = 8.0  # m/s along planned routes (on the straights)
+    corner_accel: float = 3.0  # m/s^2 lateral acceleration allowed in corners (planned routes slow down for them)
     stagger_s: float = 3.0  # agent i starts i * stagger_s seconds after agent 0
     trajectories: tuple[str, ...] = ()  # TUM files; agent i follows file i when given
     nthreads: int = 0  # open3d ray-casting threads, 0 = all cores
@@ -48,6 +49,7 @@ class Simulation:
         rng = np.random.default_rng([config.seed, 7])
         n_planned = max(config.agents - len(config.trajectories), 0)
         planned = self._plan(world, n_planned, rng, config) if n_planned else []
+        planned = [replace(r, max_lateral_accel=config.corner_accel) for r in planned]
         given = [TrajectoryRoute(read_tum(p), t_start=i * config.stagger_s) for i, p in enumerate(config.trajectories)]
         self.routes: list[GraphRoute | TrajectoryRoute] = (given + planned)[: max(config.agents, len(given))]
         self.caster = WorldCaster(world, nthreads=config.nthreads)

@@ -91,9 +91,12 @@ def simulate_keyframes(spec: str = "sim:procedural?seed=3", agents: int = 3, spa
     records, gt_all, offsets_out = [], {}, {}
     for i in range(agents):
         route, agent_id = sim.routes[i], sim.agent_id(i)
-        dt = spacing / sim.config.speed
-        stamps = route.t_start + np.arange(starts[i], starts[i] + limits[i]) * dt
-        stamps = stamps[stamps <= route.t_start + route.duration]
+        arcs = np.arange(starts[i], starts[i] + limits[i]) * spacing  # a keyframe every `spacing` metres
+        if hasattr(route, "time_at"):  # planned routes slow down for corners
+            stamps = np.array([route.time_at(s) for s in arcs if s <= route.lane.length])
+        else:
+            stamps = route.t_start + arcs / sim.config.speed
+            stamps = stamps[stamps <= route.t_start + route.duration]
         gt = [sim.gt_T_world_lidar(i, float(t)) for t in stamps]
         rng = np.random.default_rng([seed, i, 99])
         ox, oy, oyaw = offsets[i % len(offsets)]

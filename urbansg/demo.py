@@ -34,9 +34,9 @@ class DemoConfig:
     seed: int = 14
     out: str = "demo-out"
     db: str | None = None  # default: duckdb in the output folder
-    # Tuned for a 2-core machine: 3 x 250 frames at 8 m/s (200 m each; in the 3x3-block city of seed 14 the
-    # agents drive the same streets 3 s apart and turn at two junctions), four 256x144 cameras. Measured: the
-    # agents' odometry diverges at 12 m/s, and drifts by metres on some other routes (seeds 18 and 20).
+    # Tuned for a 2-core machine: 3 x 250 frames at up to 8 m/s (the vehicles slow down for corners: ~175 m each;
+    # in the 3x3-block city of seed 14 the agents drive the same streets 3 s apart and turn at two junctions),
+    # four 256x144 cameras. Odometry drift on these and other routes: python -m bench.odometry.
     # On an OSM world (--world osm:FILE) the simulator plans meeting routes instead (sim.routes.meeting_routes):
     # agents 1 and 2 start later and 50-110 m away on side streets and join agent 0's route after a while.
     frames: int = 250
@@ -160,21 +160,11 @@ def _drive(config, spec, address, tokens, time_offset, out, server_log, procs, p
                 procs[agent] = (subprocess.Popen(
                     [sys.executable, "-m", "urbansg.cli", "agent", "--server", address, "--agent-id", agent,
                      "--agent-index", str(i), "--dataset", spec, "--time-offset", repr(time_offset)],
-                    env={**os.environ, **_agent_grid(config), **config.extra_env, "URBANSG_AGENT_TOKEN": token},
+                    env={**os.environ, **config.extra_env, "URBANSG_AGENT_TOKEN": token},
                     stdout=open(stdout, "w"), stderr=open(stderr, "w")), stdout, stderr)
             live.update(_progress_table(procs, tokens, config.frames, server_log, time.monotonic() - t0))
             time.sleep(0.5)
         live.update(_progress_table(procs, tokens, config.frames, server_log, time.monotonic() - t0))
-
-
-def _agent_grid(config) -> dict:
-    """On OSM worlds the agents register on a 0.3 m grid: the 0.5 m default diverged on the Oxford meeting
-    routes (agent 2: 59 % drift) while 0.3 m diverges on the procedural demo route. The agent's odometry is not
-    robust to this choice yet (an open issue); a user's own URBANSG_AGENT_ODOMETRY__VOXEL_SIZE_M wins."""
-    name = "URBANSG_AGENT_ODOMETRY__VOXEL_SIZE_M"
-    if not config.world.startswith("osm:") or name in os.environ:
-        return {}
-    return {name: "0.3"}
 
 
 def _server_progress(server_log: Path) -> dict:

@@ -11,6 +11,7 @@ from scipy.spatial.transform import Rotation
 from agent.config import OdometryConfig
 from agent.odometry import LidarOdometry
 from agent.preprocess import preprocess
+from datasets.spec import build_simulation
 
 
 def kitti_ground_truth_in_lidar(folder) -> list[np.ndarray]:
@@ -94,3 +95,63 @@ def test_vgicp_local_map_and_scan_to_scan_modes_also_track_kitti(shared_data):
         last = run_odometry(scans, np.arange(len(scans)) * 0.1, config)[-1]
         assert np.linalg.norm(last.T_odom_lidar[:3, 3] - gt[:3, 3]) < 0.10, config
     assert np.linalg.norm(gt[:3, 3]) > 0.3
+
+
+def canyon_scan(rng: np.random.Generator, x: float, recess_until: float = 0.0, n: int = 12_000) -> np.ndarray:
+    """What a LiDAR at world (x, 0, 1.8) sees in a straight street canyon: walls at y = +-6 sampled afresh,
+    with 1 m deep doorway recesses every 5 m (their side faces fix the travel) only where world x <
+    ``recess_until``, and ground rings at fixed ranges around the sensor - the pattern that moves with the
+    LiDAR and pulls scan matching towards zero motion."""
+    wx = x + rng.uniform(-30, 30, n // 2)
+    recessed = (wx < recess_until) & (np.floor(wx / 2.5) % 2 == 1)
+    side = np.where(rng.random(n // 2) < 0.5, -1.0, 1.0)
+    walls = np.column_stack([wx - x, side * (6.0 + recessed), rng.uniform(-1.8, 6.0, n // 2)])
+    edges = np.arange(np.ceil((x - 30) / 2.5) * 2.5, min(x + 30, recess_until), 2.5)  # recess side faces
+    k = len(edges) * 60
+    faces = np.column_stack([np.repeat(edges, 60) - x, np.where(rng.random(k) < 0.5, -1.0, 1.0) *
+                             rng.uniform(6.0, 7.0, k), rng.uniform(-1.8, 6.0, k)])
+    radius = rng.choice(np.arange(3.0, 30.0, 0.8), n // 2)
+    azimuth = rng.uniform(0, 2 * np.pi, n // 2)
+    ground = np.column_stack([radius * np.cos(azimuth), radius * np.sin(azimuth), np.full(n // 2, -1.8)])
+    ground = ground[np.abs(ground[:, 1]) < 6.0]
+    points = np.vstack([walls, faces, ground])
+    points += rng.normal(0, 0.01, points.shape)
+    return np.column_stack([points, np.zeros(len(points))]).astype(np.float32)
+
+
+def test_in_a_street_canyon_the_odometry_keeps_the_predicted_travel_instead_of_stopping():
+    rng = np.random.default_rng(5)
+    step, frames = 0.8, 90  # 8 m/s; the last recess is out of range from frame ~50 on
+    scans = [canyon_scan(rng, step * k, recess_until=10.0) for k in range(frames)]
+    stamps = np.arange(frames) * 0.1
+    results = run_odometry(scans, stamps)
+    previous = run_odometry(scans, stamps, OdometryConfig(degenerate_eigenvalue=0.0, wide_correspondence_m=0.0))
+    travelled = step * (frames - 1)
+    error = abs(results[-1].T_odom_lidar[0, 3] - travelled)
+    previous_error = abs(previous[-1].T_odom_lidar[0, 3] - travelled)
+    print(f"canyon: {travelled:.1f} m travelled, end error {error:.2f} m (without degeneracy handling "
+          f"{previous_error:.2f} m)")
+    accepted = [r for r in results[55:] if r.ok]  # (GICP may not converge along a free direction: flagged)
+    assert len(accepted) >= 20 and all(r.degenerate_directions > 0 for r in accepted)  # recognised ...
+    assert error < 0.8  # ... and the travel kept (1.1 %)
+    assert previous_error > 3 * error  # what the remapping buys (the ring pattern pulls towards zero)
+
+
+def test_a_turn_taken_at_full_speed_is_recovered_by_the_wide_retry():
+    """The simulated city of the demo, driven without slowing for the corner: the yaw rate jumps from 2 to 110
+    degrees/s within one frame, the constant-velocity guess lands outside the 1 m gate and the plain
+    registration settles in wrong minima (flagged or not) for the rest of the turn."""
+    sim = build_simulation("sim:procedural?blocks=3&seed=14&agents=1&frames=250&speed=8&corner_accel=1000",
+                           cameras=0)
+    frames = [sim.frame(0, k) for k in range(85, 112)]  # straight, the turn (frames 96-103), straight
+    gt = [np.linalg.inv(frames[0].gt_T_world_lidar) @ f.gt_T_world_lidar for f in frames]
+    scans, stamps = [f.points for f in frames], [f.stamp for f in frames]
+    results = run_odometry(scans, stamps)
+    without = run_odometry(scans, stamps, OdometryConfig(wide_correspondence_m=0.0))
+    error = np.linalg.norm(results[-1].T_odom_lidar[:3, 3] - gt[-1][:3, 3])
+    error_without = np.linalg.norm(without[-1].T_odom_lidar[:3, 3] - gt[-1][:3, 3])
+    print(f"full-speed turn: end error {error:.2f} m with the wide retry ({sum(r.wide_retry for r in results)} used), "
+          f"{error_without:.2f} m without")
+    assert any(r.wide_retry for r in results[11:19]) and all(r.ok for r in results)
+    assert error < 0.15
+    assert error_without > 1.0

@@ -40,7 +40,7 @@ def test_slam_joins_the_maps_without_wrong_closures_and_tracks_ground_truth(demo
     out, report = demo_run
     assert report["maps_joined"] and report["loop_closures"]["inter"] >= 1
     assert report["loop_closures"]["wrong_inter"] == 0
-    assert all(a["keyframes"] >= 15 for a in report["agents"].values())
+    assert all(a["keyframes"] >= 12 for a in report["agents"].values())  # ~110 m each (slower in the corner), one per 8 m
     assert report["ate_m"] < 1.0
     # the exported estimate and the aligned ground truth agree (an independent read of the TUM files)
     est = np.loadtxt(out / "trajectories" / "agent1.tum")[:, 1:4]

@@ -35,7 +35,7 @@ def observed_city():
         T_offset[:2, 3] = (500.0 * (k + 1), 200.0 * (k + 1))  # unknown initial poses, as in the paper's test
         for seq, s in enumerate(np.arange(0.0, route.lane.length, 8.0)):  # a keyframe every 8 m
             key = (f"agent{k}", seq)
-            T = route.T_world_vehicle(route.t_start + s / route.speed)
+            T = route.T_world_vehicle(route.time_at(s))
             true_poses[key], unjoined_poses[key] = T, T_offset @ T
             for o in objects:
                 if math.dist(o.center[:2], T[:2, 3]) > RANGE_M or rng.random() < 0.3:  # missed detections

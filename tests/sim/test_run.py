@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 from scipy.spatial.transform import Rotation
 from typer.testing import CliRunner
 
@@ -54,6 +55,35 @@ def test_planned_route_turns_at_junctions(small_world):
     assert route.lane.length >= straight_line
     if abs(g.nodes[a]["xy"] - g.nodes[b]["xy"]).min() > 30:  # diagonal trip on a grid: must turn
         assert turn > np.radians(60)
+
+
+def test_planned_routes_slow_down_for_corners_like_a_car(small_world):
+    """Speed and yaw rate measured from the poses by finite differences: full speed on the straights, lateral
+    acceleration (speed x yaw rate) within the route's limit in the corners, no jump in speed."""
+    g = small_world.graph
+    corners = [n for n in g.nodes if g.degree(n) >= 3]
+    route = next(r for r in (GraphRoute.from_nodes(g, plan_route(g, [a, b]), "right", speed=10.0)
+                             for a in corners for b in corners[::-1] if a != b)
+                 if _total_turn(r) > np.radians(60))
+    t = np.arange(route.t_start, route.t_start + route.duration, 0.05)
+    T = [route.T_world_vehicle(x) for x in t]
+    xy = np.array([p[:2, 3] for p in T])
+    yaw = np.unwrap([np.arctan2(p[1, 0], p[0, 0]) for p in T])
+    speed = np.linalg.norm(np.diff(xy, axis=0), axis=1) / 0.05
+    lateral = speed * np.abs(np.diff(yaw)) / 0.05
+    assert speed.max() == pytest.approx(10.0, rel=0.02)  # straights at full speed
+    assert speed.min() < 7.0  # slowed for the corner
+    assert np.percentile(lateral, 99) < 1.25 * route.max_lateral_accel
+    # (percentiles: at a polyline vertex one finite-difference chord cuts the corner)
+    assert np.percentile(np.abs(np.diff(speed)), 99) / 0.05 < 1.25 * route.max_longitudinal_accel
+    assert route.duration > route.lane.length / route.speed  # the corners cost time
+    end = route.T_world_vehicle(route.t_start + route.duration)[:2, 3]
+    assert np.linalg.norm(end - route.lane.at(route.lane.length)) < 1e-6  # and the route is driven to its end
+
+
+def _total_turn(route) -> float:
+    headings = route.lane.heading(np.linspace(5, route.lane.length - 5, 200))
+    return float(np.abs(np.angle(np.exp(1j * np.diff(headings)))).sum())
 
 
 def test_a_trajectory_file_is_followed_as_given(small_world, tmp_path):

@@ -132,7 +132,7 @@ def simulated_city(store, blocks=(4, 4), block_size: float = 90.0, n_agents: int
         store.register_agent(agent)
         offset = yaw_pose(150.0 * k, -120.0 * k, 0.15 * k)  # each agent's own map before the join
         for seq, s in enumerate(np.arange(0.0, route.lane.length, spacing_m)):
-            t = route.t_start + s / route.speed
+            t = route.time_at(s)
             T = route.T_world_vehicle(t)
             true[(agent, seq)], unjoined[(agent, seq)] = T, offset @ T
             items.append(keyframe(agent, seq))
