@@ -71,5 +71,6 @@ def register(app: typer.Typer) -> None:
 def _summary_line(agent_id: str, s) -> str:
     stages = ", ".join(f"{k} {1e3 * v / max(s.frames, 1):.0f} ms" for k, v in s.stage_s.items())
     return (f"{agent_id}: {s.frames} frames at {s.frames_per_s:.1f}/s ({stages}); {s.keyframes} keyframes, "
-            f"{s.odometry_failures} odometry failures, {s.static_observations} static and "
+            f"{s.odometry_failures} odometry failures ({s.wide_retries} wide retries, {s.degenerate_frames} degenerate "
+            f"frames), {s.static_observations} static and "
             f"{s.dynamic_observations} dynamic observations")

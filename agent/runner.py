@@ -20,6 +20,8 @@ class RunSummary:
     frames: int = 0
     keyframes: int = 0
     odometry_failures: int = 0
+    wide_retries: int = 0  # registrations that lost track and were recovered by the wide retry
+    degenerate_frames: int = 0  # frames that kept the prediction along an unconstrained direction
     static_observations: int = 0
     dynamic_observations: int = 0
     wall_s: float = 0.0
@@ -32,6 +34,8 @@ class RunSummary:
         self.frames += 1
         self.keyframes += result.keyframe_seq is not None
         self.odometry_failures += not result.odometry.ok
+        self.wide_retries += result.odometry.wide_retry
+        self.degenerate_frames += result.odometry.degenerate_directions > 0
         self.static_observations += len(result.static)
         self.dynamic_observations += len(result.dynamic)
         self.stage_s["preprocess"] += result.times.preprocess_s
