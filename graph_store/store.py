@@ -64,7 +64,12 @@ class Store:
 
     @contextmanager
     def read(self):
+        """A connection for reads. PostgreSQL: in autocommit - under its READ COMMITTED default every statement
+        takes a fresh snapshot anyway, and this saves the BEGIN and ROLLBACK round trips of a transaction around
+        them (a 50 m radius query costs about three round trips). DuckDB: one snapshot transaction."""
         with self.engine.connect() as conn:
+            if self.dialect == "postgresql":
+                conn = conn.execution_options(isolation_level="AUTOCOMMIT")
             yield conn
 
     def checkpoint(self, min_wal_bytes: int = 64 << 20) -> bool:
