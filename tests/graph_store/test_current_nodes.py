@@ -144,15 +144,20 @@ def test_current_table_equals_current_versions_through_the_writer(store, seed):
     brute_force_checks(store, rng)
 
 
+def scatter_trees(store, rng: np.random.Generator, n: int, extent_m: float) -> None:
+    """One revision creating ``n`` trees uniformly over an ``extent_m`` square."""
+    with store.graph_revision("observation", "grid") as g:
+        for _ in range(n):
+            g.create_node("static", "tree", position=(*rng.uniform(0, extent_m, 2), 0.0), label="tree")
+
+
 def test_compaction_writes_hilbert_order_and_only_when_the_tail_has_grown(duckdb_url):
     from graph_store.migrate import upgrade_to_head
 
     upgrade_to_head(duckdb_url)
     rng = np.random.default_rng(5)
     with open_store(duckdb_url) as store:
-        with store.graph_revision("observation", "grid") as g:
-            for _ in range(3000):
-                g.create_node("static", "tree", position=(*rng.uniform(0, 1000, 2), 0.0), label="tree")
+        scatter_trees(store, rng, 3000, 1000.0)
         assert store.current_nodes_tail() == (3000, 3000)
         with store.read() as conn:
             assert current_nodes.needs_compaction(conn)
@@ -253,9 +258,7 @@ def test_the_idle_ingest_writer_compacts_the_current_table(duckdb_url):
     upgrade_to_head(duckdb_url)
     rng = np.random.default_rng(8)
     with open_store(duckdb_url) as store:
-        with store.graph_revision("observation", "grid") as g:
-            for _ in range(2500):
-                g.create_node("static", "tree", position=(*rng.uniform(0, 500, 2), 0.0), label="tree")
+        scatter_trees(store, rng, 2500, 500.0)
         before = find_nodes(store, NodeQuery(near=(250, 250), radius=60))
         assert store.current_nodes_tail() == (2500, 2500)
         writer = IngestWriter(store).start()
