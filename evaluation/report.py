@@ -96,6 +96,7 @@ class RunReport:
     events: dict
     alignment: str
     timing: dict = field(default_factory=dict)
+    wrong_loops: tuple = ()  # (target (agent, seq), source (agent, seq), translation error m, rotation error deg)
 
     @property
     def maps_joined(self) -> bool:
@@ -113,7 +114,9 @@ class RunReport:
             "ate_m": r(self.ate_m),
             "loop_closures": {"intra": self.loops_intra, "inter": self.loops_inter, "wrong": self.loops_wrong,
                               "wrong_inter": self.loops_wrong_inter,
-                              "wrong_means": f"> {WRONG_LOOP_M:g} m or {WRONG_LOOP_DEG:g} deg from the ground-truth relative pose"},
+                              "wrong_means": f"> {WRONG_LOOP_M:g} m or {WRONG_LOOP_DEG:g} deg from the ground-truth relative pose",
+                              "wrong_edges": [{"target": list(t), "source": list(src), "error_m": r(m), "error_deg": r(d)}
+                                              for t, src, m, d in self.wrong_loops]},
             "maps_joined": self.maps_joined, "maps": self.maps,
             "static_objects": {**obj(self.static_any), "seen_by_all_agents": obj(self.static_all)},
             "intersections": {**inter(self.intersections_all), "turned": inter(self.intersections_turned),
@@ -253,7 +256,9 @@ def compute_report(inputs: ReportInputs, gt: GroundTruth, timing: dict | None = 
         rel = kitti_relative_error([est[k] for k in keys], [gt.T_world_keyframe[k] for k in keys])
         agents[agent] = AgentScores(len(keys), float(np.sqrt(err.mean())), rel.translation_pct, rel.rotation_deg_per_km)
     edges = [e for e in inputs.loop_edges if e.target in gt.T_world_keyframe and e.source in gt.T_world_keyframe]
-    bad = [e for e in edges if (lambda t, r: t > WRONG_LOOP_M or r > WRONG_LOOP_DEG)(*loop_edge_error(e, gt.T_world_keyframe))]
+    errors = [(e, *loop_edge_error(e, gt.T_world_keyframe)) for e in edges]
+    bad = [e for e, t, r in errors if t > WRONG_LOOP_M or r > WRONG_LOOP_DEG]
+    wrong_loops = tuple((e.target, e.source, t, r) for e, t, r in errors if t > WRONG_LOOP_M or r > WRONG_LOOP_DEG)
     wrong, wrong_inter = len(bad), sum(1 for e in bad if e.target[0] != e.source[0])
     inter = sum(1 for e in edges if e.target[0] != e.source[0])
     # static objects and junctions: each prediction is moved into the main map's frame through the ground truth
@@ -283,7 +288,7 @@ def compute_report(inputs: ReportInputs, gt: GroundTruth, timing: dict | None = 
         f"ground truth moved into the estimate's frame: rigid Umeyama alignment in the ground plane (yaw + translation) "
         f"per map over its keyframe positions "
         f"({len(T_of_map)} map(s)); objects and junctions of the other maps moved into the largest map's frame "
-        f"through their map's alignment", dict(timing or {}))
+        f"through their map's alignment", dict(timing or {}), wrong_loops)
 
 
 def _map_of_members(agents, map_of: dict):

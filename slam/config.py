@@ -35,6 +35,7 @@ class SlamConfig(BaseModel):
     verify_fitness_gate: float = Field(5.0, description="residual gate (m) of the fitness score")
     verify_min_inlier_ratio: float = Field(0.5, description="fraction of source points within fine correspondence")
     verify_max_translation: float = Field(12.0, description="a place match further apart than this (m) is rejected")
+    verify_min_eigenvalue: float = Field(10.0, description="reject a match whose GICP Hessian has a direction weaker than this per inlier (0: off): in a street canyon the offset along the street is unconstrained (measured on the Oxford demo: the two wrong loops 1.0, right ones 25-110)")
     verify_threads: int = Field(1, description="small_gicp alignment threads (1 keeps results bit-for-bit reproducible)")
     verify_max_iterations: int = Field(20, description="GICP iterations per stage (wrong places rarely converge)")
     prepare_threads: int = Field(2, description="threads for covariance estimation (per point, so deterministic)")

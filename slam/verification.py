@@ -3,7 +3,9 @@
 Two stages: a coarse alignment with a wide correspondence gate (the Scan Context yaw only gives the
 rotation), then a fine one whose inlier ratio says how much of the scans really overlap.
 Acceptance needs all of: converged, fitness (mean squared residual within the gate) small enough,
-enough inliers, and a plausible offset for "the same place".
+enough inliers, a plausible offset for "the same place", and a well-constrained fine alignment: in a street
+canyon GICP cannot tell where along the street the two scans are, matches with a good fitness at any offset
+along it, and such a loop (seen on Oxford: 3.9 and 6.4 m off, 0.1 degrees) would pull the maps apart.
 """
 from __future__ import annotations
 
@@ -11,6 +13,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from lidar.degeneracy import hessian_eigen
 from lidar.registration import PreparedScan, RegistrationConfig, prepare_scan, register
 from slam.config import SlamConfig
 
@@ -68,6 +71,8 @@ def verify_loop(target: PreparedScan, source: PreparedScan, T_target_source_init
         reason = f"inlier ratio {fine.inlier_ratio:.2f} < {config.verify_min_inlier_ratio}"
     elif offset > config.verify_max_translation:
         reason = f"offset {offset:.1f} m > {config.verify_max_translation} m"
+    elif (weakest := hessian_eigen(fine.hessian, fine.num_inliers)[0][0]) < config.verify_min_eigenvalue:
+        reason = f"degenerate: weakest direction {weakest:.1f} < {config.verify_min_eigenvalue} per inlier"
     else:
         reason = "ok"
     return LoopVerdict(reason == "ok", T, fine.fitness, fine.inlier_ratio, fine.converged, reason)

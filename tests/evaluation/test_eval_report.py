@@ -128,6 +128,9 @@ def test_intersections_paper_protocol(run):
     assert d["events"]["merge"] == 2 and d["events"]["retransform"] == 0
     assert {k: d["loop_closures"][k] for k in ("intra", "inter", "wrong", "wrong_inter")} == \
         {"intra": 1, "inter": 1, "wrong": 1, "wrong_inter": 0}  # the wrong edge is the intra-agent one
+    (bad,) = d["loop_closures"]["wrong_edges"]  # which edge, and how far off (it was built 2 m off)
+    assert bad["target"] == ["a0", 5] and bad["source"] == ["a0", 40]
+    assert bad["error_m"] == pytest.approx(2.0, abs=1e-3) and bad["error_deg"] == pytest.approx(0.0, abs=1e-3)
 
 
 def test_unjoined_maps_are_aligned_separately_and_reported():

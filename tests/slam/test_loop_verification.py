@@ -71,3 +71,45 @@ def test_dynamic_classes_are_dropped_before_matching():
     kept = static_points(pts, labels)
     np.testing.assert_array_equal(kept, pts[4:])
     assert static_points(pts, None) is pts
+
+
+def _canyon(rng: np.random.Generator, x0: float, doors: np.ndarray | None, n: int = 16_000) -> np.ndarray:
+    """A scan at world (x0, 0) in a straight street: ground, walls at y = +-6 and, when ``doors`` (world x of
+    recess edges, irregular) is given, 1 m deep recesses between every other pair of edges with their side faces
+    and a building across the street at x = 30; in the scan's own frame."""
+    x = rng.uniform(x0 - 40, x0 + 40, n // 2)
+    recessed = (np.searchsorted(doors, x) % 2 == 1) if doors is not None else np.zeros(len(x), bool)
+    walls = np.column_stack([x, np.where(rng.random(n // 2) < 0.5, -1.0, 1.0) * (6.0 + recessed),
+                             rng.uniform(0, 8, n // 2)])
+    ground = np.column_stack([rng.uniform(x0 - 40, x0 + 40, n // 2), rng.uniform(-6, 6, n // 2), np.zeros(n // 2)])
+    parts = [walls, ground]
+    if doors is not None:
+        edges = doors[np.abs(doors - x0) < 40]
+        k = len(edges) * 300
+        parts.append(np.column_stack([np.repeat(edges, 300), np.where(rng.random(k) < 0.5, -1.0, 1.0) *
+                                      rng.uniform(6.0, 7.0, k), rng.uniform(0, 8, k)]))
+        m = n // 8  # and a building across the end of the street (a T-junction ahead)
+        parts.append(np.column_stack([np.full(m, 30.0), rng.uniform(-6, 6, m), rng.uniform(0, 8, m)]))
+    points = np.vstack(parts)
+    points[:, 0] -= x0
+    return np.column_stack([points + rng.normal(0, 0.01, points.shape), np.zeros(len(points))]).astype(np.float32)
+
+
+@pytest.mark.parametrize("recesses", [False, True])
+def test_a_match_that_cannot_tell_where_along_a_street_canyon_is_rejected(recesses):
+    """Two scans 2 m apart along a featureless canyon align with a good fitness at the wrong offset (the
+    prediction, 0 m): the Hessian flags it; the same street with irregular doorway recesses and a T-junction ahead is accepted at the
+    true 2 m."""
+    rng = np.random.default_rng(11)
+    config = SlamConfig()
+    doors = np.cumsum(rng.uniform(1.5, 6.0, 40)) - 60.0 if recesses else None
+    target = prepare_for_matching(_canyon(rng, 0.0, doors), None, config)
+    source = prepare_for_matching(_canyon(rng, 2.0, doors), None, config)
+    verdict = verify_loop(target, source, np.eye(4), config)
+    if recesses:
+        assert verdict.accepted, verdict.reason
+        assert abs(verdict.T_target_source[0, 3] - 2.0) < 0.2
+    else:
+        assert not verdict.accepted and verdict.reason.startswith("degenerate"), verdict.reason
+        lax = verify_loop(target, source, np.eye(4), SlamConfig(verify_min_eigenvalue=0.0))
+        assert lax.accepted and abs(lax.T_target_source[0, 3] - 2.0) > 1.0  # what the check prevents
