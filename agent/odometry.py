@@ -111,12 +111,10 @@ class LidarOdometry:
         if self._target is None:  # the first scan defines the odometry frame
             return self._finish(T_pred, source, stamp, "", 0, 1.0, 0.0, ok=True)
         T_new, result = self._register(source, T_pred, self.reg)
-        wide = self._lost(result) and self.config.wide_correspondence_m > 0
+        retry = self._wide_retry(voxels, source, T_pred) if self._lost(result) else None
+        wide = retry is not None and retry[1].inlier_ratio > result.inlier_ratio
         if wide:
-            T_retry, retry = self._wide_retry(voxels, source, T_pred)
-            wide = retry is not None and retry.inlier_ratio > result.inlier_ratio
-            if wide:
-                T_new, result = T_retry, retry
+            T_new, result = retry
         reason = self._reject_reason(result, inverse(T_pred) @ T_new)
         if reason:
             return self._finish(T_pred, source, stamp, reason, result.iterations, result.inlier_ratio, 0.0)
@@ -147,8 +145,11 @@ class LidarOdometry:
         return result.inlier_ratio < self.config.lost_inlier_fraction * typical
 
     def _wide_retry(self, voxels: np.ndarray, source: PreparedScan,
-                    T_pred: np.ndarray) -> tuple[np.ndarray, RegistrationResult | None]:
-        """Coarse grid and wide gate from the prediction (a wide basin), then the usual registration from there."""
+                    T_pred: np.ndarray) -> tuple[np.ndarray, RegistrationResult] | None:
+        """Coarse grid and wide gate from the prediction (a wide basin), then the usual registration from there
+        (None: the retry is off, or its coarse stage failed)."""
+        if self.config.wide_correspondence_m <= 0:
+            return None
         try:
             coarse_source = prepare_downsampled(voxel_means(np.asarray(voxels)[:, :3], self.config.wide_voxel_m)[0],
                                                 self.wide_reg)
@@ -159,10 +160,10 @@ class LidarOdometry:
                         voxel_means(self._target.scan.points, self.config.wide_voxel_m)[0], self.wide_reg)
                 coarse_target = self._target.coarse
         except ValueError:
-            return T_pred, None
+            return None
         T_coarse, coarse = self._register(coarse_source, T_pred, self.wide_reg, coarse_target)
         if not coarse.converged:
-            return T_pred, None
+            return None
         return self._register(source, T_coarse, self.reg)
 
     def _reject_reason(self, result: RegistrationResult, correction: np.ndarray) -> str:

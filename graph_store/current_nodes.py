@@ -16,6 +16,7 @@ from collections.abc import Mapping, Sequence
 import sqlalchemy as sa
 
 from graph_store.bulk import bulk_insert
+from graph_store.scene_reads import CURRENT_REVISION_SQL
 
 TABLE = "graph_current_nodes"
 COLUMNS = ("node_id", "version", "valid_from", "layer", "kind", "label", "x", "y", "z", "box_cx", "box_cy", "box_cz",
@@ -79,8 +80,7 @@ def rebuild(conn: sa.Connection) -> int:
     n = conn.exec_driver_sql(
         f"INSERT INTO {TABLE} ({columns}) SELECT {source} FROM graph_node_versions v "
         f"JOIN graph_nodes n ON n.node_id = v.node_id WHERE v.valid_to IS NULL ORDER BY {order}").rowcount
-    conn.execute(sa.text("UPDATE graph_current_layout SET clustered_revision = "
-                         "(SELECT coalesce(max(revision), 0) FROM graph_revisions)"))
+    _mark_clustered(conn)
     return conn.exec_driver_sql(f"SELECT count(*) FROM {TABLE}").scalar_one() if n is None or n < 0 else int(n)
 
 
@@ -97,6 +97,10 @@ def compact(conn: sa.Connection) -> int:
     conn.exec_driver_sql(f"DELETE FROM {TABLE}")
     conn.exec_driver_sql(f"INSERT INTO {TABLE} ({columns}) SELECT {columns} FROM _current_sorted")  # keeps the order
     conn.exec_driver_sql("DROP TABLE _current_sorted")
-    conn.execute(sa.text("UPDATE graph_current_layout SET clustered_revision = "
-                         "(SELECT coalesce(max(revision), 0) FROM graph_revisions)"))
+    _mark_clustered(conn)
     return int(n)
+
+
+def _mark_clustered(conn: sa.Connection) -> None:
+    """Everything written up to the current graph revision is now in clustered order."""
+    conn.exec_driver_sql(f"UPDATE graph_current_layout SET clustered_revision = ({CURRENT_REVISION_SQL})")

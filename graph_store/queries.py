@@ -15,7 +15,7 @@ import sqlalchemy as sa
 
 from graph_store.columns import BOX_FIELDS
 from graph_store.records import Box3, NodeVersion
-from graph_store.scene_reads import _json
+from graph_store.scene_reads import CURRENT_REVISION_SQL, _json, _open_as_of
 
 Point2 = tuple[float, float]
 
@@ -113,7 +113,7 @@ _BOX = ", ".join(f"v.{n}" for n in BOX_FIELDS)
 # snapshot); NULL AS valid_to: every row is current
 _CURRENT_SELECT = ("SELECT v.node_id, v.version, v.valid_from, NULL AS valid_to, v.layer, v.kind, v.label, v.x, v.y, "
                    f"v.z, {_BOX}, v.attributes, "
-                   "(SELECT coalesce(max(revision), 0) FROM graph_revisions) AS answered_at")
+                   f"({CURRENT_REVISION_SQL}) AS answered_at")
 _AS_OF_SELECT = ("SELECT v.node_id, v.version, v.valid_from, v.valid_to, NULL AS layer, NULL AS kind, v.label, v.x, "
                  f"v.y, v.z, {_BOX}, v.attributes, NULL AS answered_at")
 
@@ -168,24 +168,18 @@ def search_nodes(conn: sa.Connection, search: NodeSearch) -> SearchResult:
     return SearchResult(None, [_node_row(r, search.revision, kinds) for r in rows])
 
 
-def find_nodes(conn: sa.Connection, search: NodeSearch) -> list[NodeRow]:
-    return search_nodes(conn, search).rows
-
-
 _ANSWERED_AT, _DISTANCE = 21, 22  # positions in the select lists above
 
 
 def _node_row(r, revision: int | None, kinds: dict[int, tuple[str, str]] | None = None) -> NodeRow:
     """A result tuple (the column order of _CURRENT_SELECT / _AS_OF_SELECT) as a NodeRow, without per-column
     name lookups; as of ``revision`` a version that ends later was current (its end is not part of the answer)."""
-    node_id, version, valid_from, valid_to = r[0], r[1], r[2], r[3]
+    node_id = r[0]
     layer, kind = (r[4], r[5]) if kinds is None else kinds[node_id]
-    if revision is not None and valid_to is not None and valid_to > revision:
-        valid_to = None
     box = None if r[10] is None else Box3((r[10], r[11], r[12]), (r[13], r[14], r[15]), (r[16], r[17], r[18], r[19]))
+    version = NodeVersion(node_id, layer, kind, r[1], r[2], r[3], r[6], (r[7], r[8], r[9]), box, _json(r[20]))
     distance = r[_DISTANCE]
-    return NodeRow(NodeVersion(node_id, layer, kind, version, valid_from, valid_to, r[6], (r[7], r[8], r[9]), box,
-                               _json(r[20])), None if distance is None else float(distance))
+    return NodeRow(_open_as_of(version, revision), None if distance is None else float(distance))
 
 
 def _layers_and_kinds(conn: sa.Connection, node_ids: list[int]) -> dict[int, tuple[str, str]]:

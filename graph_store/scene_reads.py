@@ -34,8 +34,11 @@ def row_to_version(row) -> NodeVersion:
                        (m["x"], m["y"], m["z"]), box, _json(m["attributes"]))
 
 
+CURRENT_REVISION_SQL = "SELECT coalesce(max(revision), 0) FROM graph_revisions"
+
+
 def current_revision(conn: sa.Connection) -> int:
-    return conn.execute(sa.text("SELECT coalesce(max(revision), 0) FROM graph_revisions")).scalar_one()
+    return conn.execute(sa.text(CURRENT_REVISION_SQL)).scalar_one()
 
 
 def nodes_as_of(conn: sa.Connection, revision: int | None = None, layer: str | None = None) -> list[NodeVersion]:

@@ -104,8 +104,7 @@ class Store:
         """Best effort: DuckDB refuses to checkpoint while another write transaction is open (it checkpoints by
         itself later); the rewrite itself is committed either way."""
         try:
-            with self.write() as conn:
-                conn.exec_driver_sql("CHECKPOINT")
+            self.checkpoint(min_wal_bytes=0)
         except sa.exc.OperationalError as exc:
             log.info("checkpoint after rewriting graph_current_nodes deferred: %s", str(exc).splitlines()[0])
 

@@ -56,7 +56,7 @@ class RegistrationResult:
     inlier_ratio: float  # num_inliers / source points
     error: float  # the optimiser's final cost (sum over inliers)
     fitness: float  # mean squared distance of source points to their nearest target point within the gate
-    hessian: np.ndarray = field(default_factory=lambda: np.zeros((6, 6)), compare=False, repr=False)
+    hessian: np.ndarray = field(compare=False, repr=False)
     # 6x6 Gauss-Newton Hessian at the solution, for a right perturbation T_target_source @ exp([w, v]) in the
     # source frame (rotation first, as small_gicp orders it): its weak eigen-directions are what the scene
     # does not constrain (e.g. travel along a corridor)

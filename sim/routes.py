@@ -44,10 +44,11 @@ class GraphRoute:
     max_longitudinal_accel: float = 2.0  # m/s^2
 
     @classmethod
-    def from_nodes(cls, graph: nx.Graph, nodes: list, drive_side: str, speed: float = 8.0, t_start: float = 0.0):
+    def from_nodes(cls, graph: nx.Graph, nodes: list, drive_side: str, speed: float = 8.0, t_start: float = 0.0,
+                   corner_accel: float = 3.0):
         centre = np.array([graph.nodes[n]["xy"] for n in nodes])
         width = float(np.median([graph.edges[a, b]["width"] for a, b in zip(nodes[:-1], nodes[1:])]))
-        return cls(tuple(nodes), Polyline(centre).offset(lane_offset(width, drive_side)), speed, t_start)
+        return cls(tuple(nodes), Polyline(centre).offset(lane_offset(width, drive_side)), speed, t_start, corner_accel)
 
     @cached_property
     def _timing(self) -> tuple[np.ndarray, np.ndarray]:
@@ -103,7 +104,8 @@ class TrajectoryRoute:
 
 
 def overlapping_routes(graph: nx.Graph, n_agents: int, rng: np.random.Generator, drive_side: str,
-                       min_length: float = 300.0, speed: float = 8.0, stagger_s: float = 3.0) -> list[GraphRoute]:
+                       min_length: float = 300.0, speed: float = 8.0, stagger_s: float = 3.0,
+                       corner_accel: float = 3.0) -> list[GraphRoute]:
     """Routes that all pass one hub node, from different starts to different ends, staggered in time."""
     giant = graph.subgraph(max(nx.connected_components(graph), key=len)).copy()
     nodes = list(giant.nodes)
@@ -117,7 +119,7 @@ def overlapping_routes(graph: nx.Graph, n_agents: int, rng: np.random.Generator,
             path = plan_route(giant, [a, hub, b])
             if len(set(path)) == len(path) and len(path) > 2:
                 break
-        routes.append(GraphRoute.from_nodes(giant, path, drive_side, speed, t_start=i * stagger_s))
+        routes.append(GraphRoute.from_nodes(giant, path, drive_side, speed, i * stagger_s, corner_accel))
     return routes
 
 
@@ -127,7 +129,7 @@ def _arc_lengths(graph: nx.Graph, path: list) -> np.ndarray:
 
 def meeting_routes(graph: nx.Graph, n_agents: int, rng: np.random.Generator, drive_side: str, length: float,
                    speed: float = 8.0, stagger_s: float = 3.0, hotspots: np.ndarray | None = None,
-                   meet_after_m: tuple[float, float] = (50.0, 110.0)) -> list[GraphRoute]:
+                   meet_after_m: tuple[float, float] = (50.0, 110.0), corner_accel: float = 3.0) -> list[GraphRoute]:
     """Routes that start apart and meet later (as separate sessions of one city do): agent 0 drives ``length``
     metres through a hub (the node with most ``hotspots`` - e.g. mapped objects - within 60 m); agent i > 0
     starts later, ``meet_after_m`` metres away on a side street no other agent uses, and joins agent 0's route at
@@ -147,7 +149,8 @@ def meeting_routes(graph: nx.Graph, n_agents: int, rng: np.random.Generator, dri
     for hub in order[:60]:
         if hotspots is not None and len(hotspots) and score[nodes.index(hub)] < 0.5 * score.max():
             break
-        routes = _meeting_routes_at(giant, hub, n_agents, rng, drive_side, length, speed, stagger_s, meet_after_m)
+        routes = _meeting_routes_at(giant, hub, n_agents, rng, drive_side, length, speed, stagger_s, meet_after_m,
+                                    corner_accel)
         if routes is None:
             continue
         sharpest = max(_sharpest_turn_deg(r, length, speed) for r in routes)
@@ -167,7 +170,8 @@ def _sharpest_turn_deg(route: GraphRoute, length: float, speed: float, rate_hz: 
     return float(np.degrees(np.abs(np.angle(np.exp(1j * np.diff(route.lane.heading(s))))).max(initial=0.0)))
 
 
-def _meeting_routes_at(g: nx.Graph, hub, n_agents, rng, drive_side, length, speed, stagger_s, meet_after_m):
+def _meeting_routes_at(g: nx.Graph, hub, n_agents, rng, drive_side, length, speed, stagger_s, meet_after_m,
+                       corner_accel):
     dist = nx.single_source_dijkstra_path_length(g, hub, weight=_cost)
     # agent 0: from about 0.3 * length before the hub to beyond it (a simple path of at least `length`)
     before = [n for n, d in dist.items() if 0.2 * length < d < 0.45 * length]
@@ -184,7 +188,7 @@ def _meeting_routes_at(g: nx.Graph, hub, n_agents, rng, drive_side, length, spee
     if base is None:
         return None
     s_base = _arc_lengths(g, base)
-    routes = [GraphRoute.from_nodes(g, base, drive_side, speed, 0.0)]
+    routes = [GraphRoute.from_nodes(g, base, drive_side, speed, 0.0, corner_accel)]
     used = set(base)
     for i in range(1, n_agents):
         t_start = i * stagger_s
@@ -197,7 +201,9 @@ def _meeting_routes_at(g: nx.Graph, hub, n_agents, rng, drive_side, length, spee
             side = g.subgraph([n for n in g.nodes if n not in used or n == m])
             d_side = nx.single_source_dijkstra_path_length(side, m, weight="length", cutoff=meet_after_m[1])
             starts = [n for n, d in d_side.items() if d >= meet_after_m[0]
-                      and s_base[j] / speed < t_start + d / speed]  # agent 0 is there first
+                      # agent 0 is there first, judged at full speed for both (a heuristic: both slow for
+                      # corners; agent i arriving first would only drive ahead of agent 0 on the shared route)
+                      and s_base[j] / speed < t_start + d / speed]
             if not starts:
                 continue
             c = starts[int(rng.integers(len(starts)))]
@@ -209,5 +215,5 @@ def _meeting_routes_at(g: nx.Graph, hub, n_agents, rng, drive_side, length, spee
                 break
         if found is None:
             return None
-        routes.append(GraphRoute.from_nodes(g, found, drive_side, speed, t_start))
+        routes.append(GraphRoute.from_nodes(g, found, drive_side, speed, t_start, corner_accel))
     return routes

@@ -1,7 +1,7 @@
 """A multi-agent simulation: world, routes, LiDAR, cameras and detector -> Frames per agent."""
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Iterator
 
 import numpy as np
@@ -49,7 +49,6 @@ class Simulation:
         rng = np.random.default_rng([config.seed, 7])
         n_planned = max(config.agents - len(config.trajectories), 0)
         planned = self._plan(world, n_planned, rng, config) if n_planned else []
-        planned = [replace(r, max_lateral_accel=config.corner_accel) for r in planned]
         given = [TrajectoryRoute(read_tum(p), t_start=i * config.stagger_s) for i, p in enumerate(config.trajectories)]
         self.routes: list[GraphRoute | TrajectoryRoute] = (given + planned)[: max(config.agents, len(given))]
         self.caster = WorldCaster(world, nthreads=config.nthreads)
@@ -67,11 +66,12 @@ class Simulation:
         sessions of one city do (a hub route there shares too little street to join the maps)."""
         if not world.layout.name.startswith("osm:"):
             return overlapping_routes(world.graph, n, rng, world.layout.drive_side, speed=config.speed,
-                                      stagger_s=config.stagger_s)
+                                      stagger_s=config.stagger_s, corner_accel=config.corner_accel)
         hotspots = np.array([o.center[:2] for o in world.objects if o.kind in ("tree", "traffic_sign", "traffic_light")])
         length = config.frames / config.lidar.rate_hz * config.speed + 20.0
         return meeting_routes(world.graph, n, rng, world.layout.drive_side, length, speed=config.speed,
-                              stagger_s=config.stagger_s, hotspots=hotspots.reshape(-1, 2))
+                              stagger_s=config.stagger_s, hotspots=hotspots.reshape(-1, 2),
+                              corner_accel=config.corner_accel)
 
     @property
     def n_agents(self) -> int:
