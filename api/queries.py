@@ -167,16 +167,14 @@ def events_between(store, since_revision: int = 0, until_revision: int | None = 
 
 
 def run_sql(store, sql: str, *, max_rows: int = 1000, timeout_s: float = 10.0) -> QueryResult:
-    """Read-only SQL over the views, refusing writes and file access (see api/sql_guard.py)."""
-    from api.sql_guard import guarded_readonly
-
+    """Read-only SQL over the views, refusing writes and file access (graph_store.user_sql, docs/SECURITY.md)."""
     if not sql.strip():
         raise ValidationError("sql", "must not be empty")
     if not 1 <= max_rows <= MAX_LIMIT:
         raise ValidationError("max_rows", f"must be in 1..{MAX_LIMIT}, got {max_rows}")
     if not 0 < _finite("timeout_s", timeout_s) <= 300:
         raise ValidationError("timeout_s", f"must be in (0, 300] seconds, got {timeout_s}")
-    return guarded_readonly(store, sql, max_rows=max_rows, timeout_s=timeout_s)
+    return store.user_sql().run(sql, max_rows=max_rows, timeout_s=timeout_s)
 
 
 __all__ = ["NodeQuery", "NodeMatch", "FindResult", "find_nodes", "node_history", "events_between", "run_sql"]

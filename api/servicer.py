@@ -9,7 +9,9 @@ import grpc
 from api import queries, wire
 from api.text_embedding import TextModelUnavailable
 from ingest.auth import Authenticator
-from urbansg.errors import NotFoundError, StoreError, UrbansgError, ValidationError
+from urbansg.errors import (
+    NotFoundError, OverloadedError, QueryFailedError, QueryTimeoutError, StoreError, UrbansgError, ValidationError,
+)
 from urbansg.v1 import query_pb2, query_pb2_grpc
 
 log = logging.getLogger(__name__)
@@ -48,11 +50,15 @@ class QueryServicer(query_pb2_grpc.QueryServiceServicer):
             _abort(context, grpc.StatusCode.NOT_FOUND, str(exc), field)
         except TextModelUnavailable as exc:
             _abort(context, grpc.StatusCode.FAILED_PRECONDITION, str(exc), "text")
-        except StoreError as exc:
-            message = str(exc)
-            if "statement timeout" in message:
-                _abort(context, grpc.StatusCode.DEADLINE_EXCEEDED, message, "timeout_s")
-            _abort(context, grpc.StatusCode.INVALID_ARGUMENT, message, "sql" if "query" in message else "")
+        except QueryTimeoutError as exc:
+            _abort(context, grpc.StatusCode.DEADLINE_EXCEEDED, str(exc), "timeout_s")
+        except QueryFailedError as exc:  # the user's SQL itself (refused, or failed on its own terms)
+            _abort(context, grpc.StatusCode.INVALID_ARGUMENT, str(exc), "sql")
+        except OverloadedError as exc:
+            _abort(context, grpc.StatusCode.RESOURCE_EXHAUSTED, str(exc))
+        except StoreError as exc:  # the database is unreachable or failing: a resend may work
+            log.warning("query failed in the store: %s", exc)
+            _abort(context, grpc.StatusCode.UNAVAILABLE, str(exc))
         except UrbansgError as exc:
             _abort(context, grpc.StatusCode.FAILED_PRECONDITION, str(exc))
 

@@ -68,13 +68,38 @@ def _duckdb_engine(url: str, *, read_only: bool) -> sa.Engine:
     @sa.event.listens_for(engine, "connect")
     def _load_spatial(dbapi_connection, _record):  # every connection needs the extension loaded
         dbapi_connection.execute(f"LOAD '{extension}'")
-        if not read_only:
+        if not read_only and not _configuration_locked(dbapi_connection):
             # The default 16 MB threshold checkpoints every ~50 scans and caps ingest near 170 keyframes/s;
             # the writer checkpoints when idle instead (Store.checkpoint_if_idle), see docs/BENCHMARKS.md.
             dbapi_connection.execute(f"SET checkpoint_threshold = '{DUCKDB_CHECKPOINT_THRESHOLD}'")
 
     _probe_lock(engine, url)
     return engine
+
+
+def _configuration_locked(dbapi_connection) -> bool:
+    return dbapi_connection.execute("SELECT current_setting('lock_configuration')").fetchone()[0] in (True, "true")
+
+
+def confine_duckdb(engine: sa.Engine, memory_limit: str) -> None:
+    """Make the process's DuckDB instance of ``engine`` safe to serve user SQL from, for the rest of its life.
+
+    The switches are per database INSTANCE, not per connection (checked on DuckDB 1.5): with external access off
+    no statement on any connection reads or writes a file (the database file, its WAL and spill files are the
+    engine's own and still work; so do registered Arrow tables, the writer's bulk path), and with the
+    configuration locked nothing can SET it back. Every later connection of the engine re-applies it, in case
+    DuckDB opened a new instance after the last connection closed.
+    """
+    def confine(dbapi_connection, _record=None) -> None:
+        if _configuration_locked(dbapi_connection):
+            return
+        dbapi_connection.execute(f"SET memory_limit = '{memory_limit}'")
+        dbapi_connection.execute("SET enable_external_access = false")
+        dbapi_connection.execute("SET lock_configuration = true")
+
+    sa.event.listen(engine, "connect", confine)
+    with engine.connect() as conn:
+        confine(conn.connection.driver_connection)
 
 
 def _probe_lock(engine: sa.Engine, url: str) -> None:

@@ -11,7 +11,7 @@ import sqlalchemy as sa
 
 from graph_store.engine import create_store_engine, dialect_of
 from graph_store.migrate import require_head
-from urbansg.errors import StoreError
+from urbansg.errors import QueryFailedError, QueryTimeoutError, StoreError
 
 
 @dataclass(frozen=True)
@@ -26,39 +26,17 @@ def run_readonly_query(url: str, sql: str, *, max_rows: int = 10_000, timeout_s:
     try:
         require_head(engine, url)
         with engine.connect() as conn:
-            return _run(conn, sql, max_rows, timeout_s, dialect_of(url))
+            return run_user_statement(conn, sql, max_rows, timeout_s, dialect_of(url))
     finally:
         engine.dispose()
 
 
-def readonly_query(store, sql: str, *, max_rows: int = 10_000, timeout_s: float = 30.0) -> QueryResult:
-    """Read-only SQL through an open Store (e.g. inside the server process, which holds the DuckDB file).
-
-    PostgreSQL runs it in a READ ONLY transaction. An in-process DuckDB connection cannot be made read-only,
-    so only single SELECT-like statements are let through (DuckDB's own parser classifies them).
-    """
-    if store.dialect == "duckdb":
-        _require_select(sql)
-    with store.engine.connect() as conn:
-        return _run(conn, sql, max_rows, timeout_s, store.dialect)
+def timeout_error(timeout_s: float, detail: str) -> QueryTimeoutError:
+    return QueryTimeoutError(f"the query ran longer than the statement timeout ({timeout_s:g} s): {detail}")
 
 
-_READ_STATEMENTS = ("SELECT", "EXPLAIN")
-
-
-def _require_select(sql: str) -> None:
-    import duckdb
-
-    try:
-        statements = duckdb.extract_statements(sql)
-    except duckdb.Error as exc:
-        raise StoreError(f"query failed: {str(exc).splitlines()[0]}") from exc
-    kinds = [s.type.name for s in statements]
-    if len(kinds) != 1 or kinds[0] not in _READ_STATEMENTS:
-        raise StoreError(f"query refused: only one read-only statement (SELECT) is allowed here, got {kinds or 'none'}")
-
-
-def _run(conn: sa.Connection, sql: str, max_rows: int, timeout_s: float, dialect: str) -> QueryResult:
+def run_user_statement(conn: sa.Connection, sql: str, max_rows: int, timeout_s: float, dialect: str) -> QueryResult:
+    """Run ``sql`` on a connection already made read-only by the caller (a read-only engine or a checked SELECT)."""
     timer = None
     if dialect == "postgresql":
         conn.exec_driver_sql("SET TRANSACTION READ ONLY")
@@ -74,14 +52,31 @@ def _run(conn: sa.Connection, sql: str, max_rows: int, timeout_s: float, dialect
         columns = tuple(result.keys())
         rows = result.fetchmany(max_rows + 1)
     except sa.exc.DBAPIError as exc:
-        message = str(exc.orig).strip().splitlines()[0] if exc.orig else str(exc)
-        if "interrupt" in message.lower() or "statement timeout" in message.lower():
-            message = f"the query ran longer than the statement timeout ({timeout_s:g} s): {message}"
-        raise StoreError(f"query failed: {message}") from exc
+        raise _user_error(exc, timeout_s) from exc
     finally:
         if timer is not None:
             timer.cancel()
     return QueryResult(columns, tuple(tuple(r) for r in rows[:max_rows]), len(rows) > max_rows)
+
+
+def _user_error(exc: sa.exc.DBAPIError, timeout_s: float) -> StoreError:
+    return user_error_of(exc.orig if exc.orig is not None else exc, timeout_s)
+
+
+_CURABLE_SQLSTATES = ("08", "53", "57P", "58", "XX")  # connection, resources, shutdown, internal: resend later
+
+
+def user_error_of(error: BaseException, timeout_s: float) -> StoreError:
+    """The typed error for a failed user statement: its own fault, a timeout, or the database's (resend later)."""
+    import duckdb
+
+    message = (str(error).strip().splitlines() or [type(error).__name__])[0]
+    state = getattr(error, "sqlstate", None) or ""
+    if isinstance(error, duckdb.InterruptException) or state == "57014":
+        return timeout_error(timeout_s, message)
+    if isinstance(error, (duckdb.IOException, duckdb.ConnectionException)) or state.startswith(_CURABLE_SQLSTATES):
+        return StoreError(f"the database could not run the query ({message}); resend later")
+    return QueryFailedError(f"query failed: {message}")
 
 
 def _cell(value) -> str:

@@ -45,10 +45,30 @@ class Store:
         self.dialect = dialect_of(url)
         self.engine = engine
         self._write_lock = threading.Lock()
+        self._user_sql = None
 
     # -- lifecycle ---------------------------------------------------------------------------
     def close(self) -> None:
+        if self._user_sql is not None:
+            self._user_sql.close()
         self.engine.dispose()
+
+    def confine_for_serving(self, duckdb_memory_limit: str) -> None:
+        """Before serving untrusted callers: DuckDB loses file access and settings changes, and gets a memory cap.
+        PostgreSQL needs nothing here: user SQL logs in as its own role (graph_store.user_sql)."""
+        if self.dialect == "duckdb":
+            from graph_store.engine import confine_duckdb
+
+            confine_duckdb(self.engine, duckdb_memory_limit)
+
+    def user_sql(self, reader_url: str | None = None):
+        """The confined runner of analysts' SQL (graph_store.user_sql); ``reader_url`` only matters the first time."""
+        from graph_store.user_sql import UserSql
+
+        with self._write_lock:
+            if self._user_sql is None:
+                self._user_sql = UserSql(self, reader_url)
+            return self._user_sql
 
     def __enter__(self) -> "Store":
         return self

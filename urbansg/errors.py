@@ -20,8 +20,28 @@ class StoreError(UrbansgError):
     """The store refused or failed an operation."""
 
 
+class QueryFailedError(StoreError):
+    """A user's query failed because of its own text (syntax, unknown column, division by zero)."""
+
+
+class SqlRefusedError(QueryFailedError):
+    """A user's SQL was refused before or while it ran: not one read-only query, or it reached past the store."""
+
+
+class QueryTimeoutError(StoreError):
+    """A user's query ran past its statement timeout."""
+
+
+class OverloadedError(UrbansgError):
+    """Capacity is used up right now; the same request may succeed after a pause."""
+
+
 class StoreLockedError(StoreError):
     """Another process holds the (single-writer) database."""
+
+
+class WorkerLockedError(StoreError):
+    """Another worker of the same role (SLAM worker, scene-graph builder) already runs on this store."""
 
 
 class SchemaVersionError(StoreError):

@@ -69,6 +69,10 @@ def test_answers_equal_the_library_and_errors_name_fields(served):
         assert code_of(lambda: client.sql("SELECT * FROM read_csv('/etc/passwd')")) == (
             grpc.StatusCode.INVALID_ARGUMENT, "sql")
         assert code_of(lambda: client.sql("DELETE FROM graph_nodes")) == (grpc.StatusCode.INVALID_ARGUMENT, "sql")
+        # COPY ... TO STDOUT was UNKNOWN; a statement of its own fault is INVALID_ARGUMENT, a timeout its own code
+        assert code_of(lambda: client.sql("COPY objects TO STDOUT")) == (grpc.StatusCode.INVALID_ARGUMENT, "sql")
+        assert code_of(lambda: client.sql("SELECT no_such_column FROM objects")) == (
+            grpc.StatusCode.INVALID_ARGUMENT, "sql")
 
 
 def test_subscribe_delivers_an_event_written_after_subscribing(served):

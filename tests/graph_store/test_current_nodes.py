@@ -193,10 +193,11 @@ def test_migration_0005_builds_the_table_from_existing_data(store):
     with store.read() as conn:
         assert conn.exec_driver_sql("SELECT count(*) FROM information_schema.tables "
                                     "WHERE table_name = 'graph_current_nodes'").scalar() == 0
-    assert upgrade_engine(store.engine) == "0005"
+    assert upgrade_engine(store.engine, "0005") == "0005"
     assert current_table(store) == expected
     assert store.current_nodes_tail() == (0, len(expected))
     assert [find_nodes(store, q) for q in queries] == answers
+    upgrade_engine(store.engine)
     brute_force_checks(store, rng)
 
 

@@ -92,8 +92,10 @@ def test_events_view_lists_nodes(store, city):
 
 
 def test_read_only_queries_through_an_open_store(store, city):
-    from graph_store.readonly import readonly_query
     from urbansg.errors import StoreError
+
+    def readonly_query(store, sql):
+        return store.user_sql().run(sql, max_rows=100, timeout_s=10)
 
     assert readonly_query(store, "SELECT count(*) FROM objects").rows == ((3,),)
     for statement in ("DELETE FROM graph_nodes", "SELECT 1; DELETE FROM agents", "DROP VIEW objects"):
