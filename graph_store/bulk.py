@@ -8,10 +8,13 @@ from __future__ import annotations
 import itertools
 from collections.abc import Mapping, Sequence
 
+import psycopg
 import pyarrow as pa
 import sqlalchemy as sa
 
 _names = itertools.count()
+# psycopg's binary dumpers wrap what does not fit (2^31 into int4 arrives as -2^31): check these ranges first
+_PG_INT_RANGES = {"int2": (-(1 << 15), (1 << 15) - 1), "int4": (-(1 << 31), (1 << 31) - 1)}
 
 
 def bulk_insert(conn: sa.Connection, table: str, columns: Mapping[str, Sequence], extra_sql: Mapping[str, str] | None = None) -> int:
@@ -54,11 +57,25 @@ def _postgres_copy(conn: sa.Connection, table: str, columns: Mapping[str, Sequen
     raw = conn.connection.driver_connection
     names = list(columns)
     types = _postgres_column_types(conn, table)
+    for name in names:
+        _check_pg_int_range(table, name, types[name], columns[name])
     with raw.cursor() as cursor:
         with cursor.copy(f"COPY {table} ({', '.join(names)}) FROM STDIN (FORMAT BINARY)") as copy:
             copy.set_types([types[name] for name in names])
             for row in zip(*columns.values()):
                 copy.write_row(row)
+
+
+def _check_pg_int_range(table: str, name: str, udt: str, values: Sequence) -> None:
+    if udt not in _PG_INT_RANGES:
+        return
+    present = [v for v in values if v is not None]
+    low, high = _PG_INT_RANGES[udt]
+    if present and not (low <= min(present) and max(present) <= high):
+        bad = next(v for v in present if not low <= v <= high)
+        # what PostgreSQL itself raises for an out-of-range integer in text form (SQLSTATE 22003)
+        raise psycopg.errors.NumericValueOutOfRange(f"value {bad} is out of range for type {udt} "
+                                                    f"(column {table}.{name})")
 
 
 _PG_TYPES: dict[tuple[str, str], dict[str, str]] = {}

@@ -1,4 +1,4 @@
-"""Bearer-token authentication (an interceptor) and the principals it yields.
+"""Bearer-token authentication and the principals it yields (ingest.admission applies it to every call).
 
 Tokens come from ``URBANSG_TOKENS`` ("agent_id=token,...", "*name=token" for a read-only client)
 and/or a JSON file (``URBANSG_TOKENS_FILE``): either {"agent_id": "token", ...} or
@@ -19,7 +19,6 @@ from urbansg.errors import UrbansgError
 
 AGENT_SCOPES = frozenset({"ingest", "transforms"})
 READER_SCOPES = frozenset({"read", "transforms"})
-UNAUTHENTICATED_METHODS = ("/grpc.health.v1.Health/", "/grpc.reflection.")
 
 
 @dataclass(frozen=True)
@@ -116,40 +115,6 @@ class Authenticator:
         if principal is None:  # the interceptor already refused; this guards direct calls
             context.abort(grpc.StatusCode.UNAUTHENTICATED, "missing or unknown bearer token")
         return principal
-
-
-class AuthInterceptor(grpc.ServerInterceptor):
-    """Refuses every urbansg RPC without a known bearer token (health and reflection stay open)."""
-
-    def __init__(self, authenticator: Authenticator):
-        self.authenticator = authenticator
-
-    def intercept_service(self, continuation, handler_call_details):
-        if handler_call_details.method.startswith(UNAUTHENTICATED_METHODS):
-            return continuation(handler_call_details)
-        metadata = handler_call_details.invocation_metadata
-        if self.authenticator.principal(metadata) is not None:
-            return continuation(handler_call_details)
-        message = ("missing bearer token: send metadata 'authorization: Bearer <token>'"
-                   if bearer_token(metadata) is None else "unknown bearer token")
-        return _refusal(continuation(handler_call_details), message)
-
-
-def _refusal(handler, message: str):
-    def deny(_request, context):
-        context.abort(grpc.StatusCode.UNAUTHENTICATED, message)
-
-    if handler is None:
-        return None
-    factories = {
-        (False, False): grpc.unary_unary_rpc_method_handler,
-        (False, True): grpc.unary_stream_rpc_method_handler,
-        (True, False): grpc.stream_unary_rpc_method_handler,
-        (True, True): grpc.stream_stream_rpc_method_handler,
-    }
-    factory = factories[(handler.request_streaming, handler.response_streaming)]
-    return factory(deny, request_deserializer=handler.request_deserializer,
-                   response_serializer=handler.response_serializer)
 
 
 def is_loopback(listen: str) -> bool:

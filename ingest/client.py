@@ -2,7 +2,9 @@
 
 Every message stays "unacknowledged" until the server acks it. When the stream breaks, the
 client reconnects with backoff and resends every unacknowledged message in order; that is safe
-because ingest is idempotent on (agent, seq) and (agent, keyframe_seq, batch).
+because ingest is idempotent on (agent, seq) and (agent, keyframe_seq, batch). Resending is bounded:
+a message sent ``max_attempts`` times, or still answered with a retryable code ``retry_timeout_s`` after
+its first send, is given up and reported in ``stats.rejected`` like a refusal.
 """
 from __future__ import annotations
 
@@ -22,7 +24,8 @@ from urbansg.v1 import common_pb2, ingest_pb2, ingest_pb2_grpc
 
 log = logging.getLogger(__name__)
 
-# Codes after which resending the same message cannot succeed.
+# Codes after which resending the same message cannot succeed. Every other code is retried (with a pause
+# that grows per message) unless the ack names a field: the server then refused the content itself.
 FINAL_CODES = {grpc.StatusCode.INVALID_ARGUMENT, grpc.StatusCode.ALREADY_EXISTS, grpc.StatusCode.PERMISSION_DENIED,
                grpc.StatusCode.FAILED_PRECONDITION, grpc.StatusCode.OUT_OF_RANGE, grpc.StatusCode.UNAUTHENTICATED}
 CODE_BY_NUMBER = {code.value[0]: code for code in grpc.StatusCode}
@@ -46,6 +49,14 @@ class ClientStats:
     reconnects: int = 0
     rejected: list[Rejection] = field(default_factory=list)
     ack_latencies_s: list[float] = field(default_factory=list)
+
+
+TLS_FAILURE_MARKS = ("Tls handshake failed", "CERTIFICATE_VERIFY_FAILED", "SSL_ERROR")
+
+
+def is_tls_failure(error: grpc.RpcError) -> bool:
+    """A connection refused by TLS (wrong or missing root certificate, wrong name): no wait cures it."""
+    return any(mark in (error.details() or "") for mark in TLS_FAILURE_MARKS)
 
 
 def channel_for(address: str, token: str | None, root_certificates: bytes | None = None) -> grpc.Channel:
@@ -89,11 +100,19 @@ def keyframe_request(agent_id: str, seq: int, stamp: float, T_odom_keyframe: np.
 
 
 class AgentClient:
-    """One agent's connection. Use ``with AgentClient(...) as client:``; ``flush()`` waits for all acks."""
+    """One agent's connection. Use ``with AgentClient(...) as client:``; ``flush()`` waits for all acks.
+
+    ``max_attempts`` bounds how often one message is sent (its first send, resends after a retryable answer
+    such as UNAVAILABLE, and resends after a reconnect); ``retry_timeout_s`` bounds how long after its first
+    send a message the server keeps answering with a retryable code is resent. A message past either bound
+    is given up: it appears in ``stats.rejected`` with the last code and a message starting "gave up".
+    None lifts a bound. A server that is unreachable costs no attempts (the stream waits for it).
+    """
 
     def __init__(self, address: str, agent_id: str, token: str | None = None, *, send_queue_size: int = 256,
                  max_in_flight: int = 128, reconnect_backoff_s: float = 0.2, max_backoff_s: float = 5.0,
-                 root_certificates: bytes | None = None):
+                 root_certificates: bytes | None = None, max_attempts: int | None = 20,
+                 retry_timeout_s: float | None = 120.0):
         self.address = address
         self.agent_id = agent_id
         self.token = token
@@ -105,14 +124,28 @@ class AgentClient:
         self._ids = itertools.count(1)
         self._closing = threading.Event()
         self._backoff = (reconnect_backoff_s, max_backoff_s)
+        self._max_attempts = max_attempts
+        self._retry_timeout_s = retry_timeout_s
+        self._attempts: dict[int, tuple[int, float]] = {}  # request id -> (sends so far, first send, monotonic)
+        self._retrying = 0  # messages pausing before they are queued again
+        self._last_break = grpc.StatusCode.UNAVAILABLE  # code of the last broken stream
         self._channel = channel_for(address, token, root_certificates)
         self._stub = ingest_pb2_grpc.IngestServiceStub(self._channel)
         self._thread: threading.Thread | None = None
 
     # -- public API --------------------------------------------------------------------------
     def register(self, description: str = "", timeout: float = 10.0) -> ingest_pb2.RegisterAgentResponse:
-        return self._stub.RegisterAgent(ingest_pb2.RegisterAgentRequest(agent_id=self.agent_id, description=description),
-                                        timeout=timeout, wait_for_ready=True)
+        """Register (idempotent), waiting up to ``timeout`` for the server; a TLS failure is raised at once."""
+        request = ingest_pb2.RegisterAgentRequest(agent_id=self.agent_id, description=description)
+        deadline = time.monotonic() + timeout
+        while True:
+            try:  # not wait_for_ready: that would hide why the connection fails until the deadline
+                return self._stub.RegisterAgent(request, timeout=max(deadline - time.monotonic(), 0.05))
+            except grpc.RpcError as error:
+                if (error.code() is not grpc.StatusCode.UNAVAILABLE or time.monotonic() >= deadline
+                        or is_tls_failure(error)):
+                    raise
+            time.sleep(min(0.2, max(deadline - time.monotonic(), 0)))
 
     def send_keyframe(self, seq: int, stamp: float, T_odom_keyframe: np.ndarray, points: np.ndarray,
                       labels: np.ndarray | None = None, timeout: float | None = None) -> int:
@@ -140,13 +173,13 @@ class AgentClient:
 
     def pending(self) -> int:
         with self._lock:
-            return len(self._unacked) + self._send_queue.qsize()
+            return len(self._unacked) + self._retrying + self._send_queue.qsize()
 
     def flush(self, timeout: float = 60.0) -> bool:
-        """Wait until every queued message is acknowledged (or finally rejected)."""
+        """Wait until every queued message is acknowledged (or finally rejected, or given up)."""
         deadline = time.monotonic() + timeout
         with self._lock:
-            while self._unacked or not self._send_queue.empty():
+            while self._unacked or self._retrying or not self._send_queue.empty():
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
                     return False
@@ -172,6 +205,13 @@ class AgentClient:
         with self._lock:
             resend = [request for request, _ in self._unacked.values()]
         for request in resend:
+            with self._lock:
+                if self._exhausted(request.request_id, time.monotonic(), by_time=False):
+                    # e.g. a message the server cannot even read, which breaks the stream every time
+                    self._give_up(request.request_id, self._last_break, "the stream broke while it was in flight")
+                    self._in_flight.release()
+                    continue
+                self._count_send(request.request_id)
             self.stats.resent += 1
             yield request
         while not self._closing.is_set() and not stream_done.is_set():
@@ -184,6 +224,7 @@ class AgentClient:
                 continue
             with self._lock:
                 self._unacked[request.request_id] = (request, time.monotonic())
+                self._count_send(request.request_id)
             self.stats.sent += 1
             yield request
 
@@ -198,6 +239,7 @@ class AgentClient:
                 stream_done.set()
             except grpc.RpcError as error:
                 stream_done.set()
+                self._last_break = error.code()
                 if error.code() in (grpc.StatusCode.UNAUTHENTICATED, grpc.StatusCode.PERMISSION_DENIED):
                     self._fail_all(error)
                     return
@@ -214,24 +256,62 @@ class AgentClient:
             entry = self._unacked.get(ack.request_id)
             if entry is None:
                 return
+            now = time.monotonic()
             retry = code not in FINAL_CODES and code is not grpc.StatusCode.OK and not ack.field
-            if retry:  # overload or deadline: it stays unacknowledged and goes out again after a pause
+            if retry and self._exhausted(ack.request_id, now):
+                self._give_up(ack.request_id, code, f"last answer: {ack.message}", ack.field)
+            elif retry:  # overload, deadline, store unavailable: it goes out again after a pause
                 request, _ = self._unacked.pop(ack.request_id)
-                self._requeue(request)
+                self._requeue(request, self._pause(ack.request_id))
             else:
                 del self._unacked[ack.request_id]
+                self._attempts.pop(ack.request_id, None)
                 if code is grpc.StatusCode.OK:
                     self.stats.acked += 1
                     self.stats.duplicates += ack.duplicate
-                    self.stats.ack_latencies_s.append(time.monotonic() - entry[1])
+                    self.stats.ack_latencies_s.append(now - entry[1])
                 else:
                     self.stats.rejected.append(Rejection(ack.request_id, code, ack.message, ack.field))
                     log.warning("agent %s: request %d rejected: %s %s", self.agent_id, ack.request_id, code, ack.message)
             self._lock.notify_all()
         self._in_flight.release()
 
-    def _requeue(self, request) -> None:
-        threading.Timer(0.1, lambda: self._send_queue.put(request)).start()
+    # the attempt bookkeeping below runs under self._lock
+    def _count_send(self, request_id: int) -> None:
+        sends, first = self._attempts.get(request_id, (0, time.monotonic()))
+        self._attempts[request_id] = (sends + 1, first)
+
+    def _exhausted(self, request_id: int, now: float, by_time: bool = True) -> bool:
+        sends, first = self._attempts.get(request_id, (0, now))
+        if self._max_attempts is not None and sends >= self._max_attempts:
+            return True
+        return by_time and self._retry_timeout_s is not None and now - first >= self._retry_timeout_s
+
+    def _pause(self, request_id: int) -> float:
+        """0.1 s after the first retryable answer, doubling per send up to max_backoff_s."""
+        sends = self._attempts.get(request_id, (1, 0.0))[0]
+        return min(0.1 * 2 ** max(sends - 1, 0), self._backoff[1])
+
+    def _give_up(self, request_id: int, code: grpc.StatusCode, why: str, field: str = "") -> None:
+        self._unacked.pop(request_id, None)
+        sends, first = self._attempts.pop(request_id, (0, time.monotonic()))
+        message = f"gave up after {sends} attempts in {time.monotonic() - first:.1f} s; {why}"
+        self.stats.rejected.append(Rejection(request_id, code, message, field))
+        log.error("agent %s: request %d %s (%s)", self.agent_id, request_id, message, code.name)
+        self._lock.notify_all()
+
+    def _requeue(self, request, delay_s: float) -> None:
+        self._retrying += 1
+
+        def put() -> None:
+            self._send_queue.put(request)  # queued before the count drops, so flush() always sees it
+            with self._lock:
+                self._retrying -= 1
+                self._lock.notify_all()
+
+        timer = threading.Timer(delay_s, put)
+        timer.daemon = True
+        timer.start()
 
     def _fail_all(self, error: grpc.RpcError) -> None:
         with self._lock:
@@ -239,6 +319,7 @@ class AgentClient:
                 self.stats.rejected.append(Rejection(request_id, error.code(), error.details() or "", ""))
                 self._in_flight.release()
             self._unacked.clear()
+            self._attempts.clear()
             while not self._send_queue.empty():
                 request = self._send_queue.get_nowait()
                 self.stats.rejected.append(Rejection(request.request_id, error.code(), error.details() or "", ""))

@@ -13,7 +13,8 @@ from grpc_reflection.v1alpha import reflection
 from graph_store import open_store
 from graph_store.migrate import upgrade_to_head
 from graph_store.store import Store
-from ingest.auth import AuthInterceptor, Authenticator, TokenRegistry, is_loopback as _is_loopback, require_safe_binding
+from ingest.admission import AdmissionInterceptor, thread_pool_size
+from ingest.auth import Authenticator, TokenRegistry, is_loopback as _is_loopback, require_safe_binding
 from ingest.servicers import IngestCore, IngestServicer, TransformsServicer
 from ingest.workers import scene_graph_builder, slam_worker
 from ingest.writer import IngestWriter
@@ -49,12 +50,16 @@ class IngestServer:
         self.store = store
         self.stopping = threading.Event()
         self.authenticator = authenticator_for(settings)
+        # before any untrusted call: DuckDB loses file access and gets its memory cap; user SQL gets its login
+        store.confine_for_serving(settings.store.duckdb_memory_limit)
+        store.user_sql(settings.query.sql_reader_url)
         self.writer = IngestWriter(store, limits.write_queue_size, limits.write_batch_max, limits.queue_wait_s)
         self.health = health.HealthServicer()
         self.server = grpc.server(
-            futures.ThreadPoolExecutor(max_workers=limits.max_concurrent_rpcs + 4, thread_name_prefix="grpc"),
-            interceptors=[AuthInterceptor(self.authenticator)],
-            maximum_concurrent_rpcs=limits.max_concurrent_rpcs,
+            futures.ThreadPoolExecutor(max_workers=thread_pool_size(limits), thread_name_prefix="grpc"),
+            interceptors=[AdmissionInterceptor(self.authenticator, limits)],
+            # admission (ingest.admission) refuses per class; this only bounds calls queued for a thread
+            maximum_concurrent_rpcs=4 * thread_pool_size(limits),
             options=[("grpc.max_receive_message_length", limits.max_message_bytes),
                      ("grpc.max_send_message_length", limits.max_message_bytes),
                      ("grpc.so_reuseport", 0)])

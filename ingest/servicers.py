@@ -1,4 +1,8 @@
-"""Thin gRPC servicers: validate, authorise, delegate to the writer/store, map outcomes to codes."""
+"""Thin gRPC servicers: validate, authorise, delegate to the writer/store, map outcomes to codes.
+
+UNAVAILABLE is reserved for what a resend can cure (the store down, full, locked); a failure caused by the
+message itself is INVALID_ARGUMENT naming the field, so that clients stop resending it.
+"""
 from __future__ import annotations
 
 import logging
@@ -15,7 +19,7 @@ from graph_store.store import Store
 from ingest import validate
 from ingest.auth import Authenticator, Principal
 from ingest.wire import limits_message, pose_revision_message
-from ingest.writer import IngestWriter, Overloaded
+from ingest.writer import IngestWriter, Overloaded, refused_for_its_data, store_refusal
 from urbansg.config import IngestSettings
 from urbansg.errors import ValidationError
 from urbansg.v1 import ingest_pb2, ingest_pb2_grpc, transforms_pb2, transforms_pb2_grpc
@@ -61,6 +65,9 @@ class IngestCore:
         self.limits = limits
 
     def start(self, request: ingest_pb2.IngestRequest, principal: Principal) -> Answer | Future:
+        if not isinstance(request, ingest_pb2.IngestRequest):  # the interceptor's stand-in for unparsable bytes
+            return Answer(grpc.StatusCode.INVALID_ARGUMENT,
+                          getattr(request, "message", "request: the bytes are not a valid message"), "request")
         try:
             record = self._record(request)
         except ValidationError as error:
@@ -89,6 +96,8 @@ class IngestCore:
         except FutureTimeout:
             return Answer(grpc.StatusCode.DEADLINE_EXCEEDED,
                           f"not confirmed within {timeout:.1f} s; resend it (ingest is idempotent)")
+        except ValidationError as error:  # the writer: the store refused this record's data
+            return answer_for_invalid(error)
         except Exception as exc:  # noqa: BLE001 - the store failed; the client may retry
             log.error("write failed: %s", exc)
             return Answer(grpc.StatusCode.UNAVAILABLE, f"the store could not commit ({type(exc).__name__}); resend later")
@@ -115,15 +124,20 @@ class IngestServicer(ingest_pb2_grpc.IngestServiceServicer):
         principal = self.auth.of_context(context)
         try:
             agent_id = validate.check_agent_id(request.agent_id, "agent_id")
+            description = validate.check_description(request.description, "description")
         except ValidationError as error:
             _abort(context, answer_for_invalid(error))
-        if len(request.description) > 1000:
-            _abort(context, Answer(grpc.StatusCode.INVALID_ARGUMENT, "description: longer than 1000 characters",
-                                   "description"))
         if not principal.may_write_as(agent_id):
             _abort(context, Answer(grpc.StatusCode.PERMISSION_DENIED,
                                    f"this token may not register agent {agent_id!r}", "agent_id"))
-        agent = self.store.register_agent(agent_id, request.description)
+        try:
+            agent = self.store.register_agent(agent_id, description)
+        except Exception as exc:  # noqa: BLE001 - mapped like an ingest write's failure
+            if refused_for_its_data(exc):  # the id is validated: only the description is left
+                _abort(context, answer_for_invalid(store_refusal(exc, "description")))
+            log.error("registering agent %r failed: %s", agent_id, exc)
+            _abort(context, Answer(grpc.StatusCode.UNAVAILABLE,
+                                   f"the store could not register the agent ({type(exc).__name__}); retry later"))
         return ingest_pb2.RegisterAgentResponse(
             agent_id=agent.agent_id, created=agent.created, has_keyframes=agent.last_keyframe_seq is not None,
             last_keyframe_seq=agent.last_keyframe_seq or 0, server_time=time.time(),
@@ -144,7 +158,8 @@ class IngestServicer(ingest_pb2_grpc.IngestServiceServicer):
         def read_requests() -> None:  # pipelining: keep reading while earlier writes commit
             try:
                 for request in request_iterator:
-                    pending.put((request.request_id, self.core.start(request, principal)))
+                    # an unparsable message has no request_id: its ack carries 0, and the stream goes on
+                    pending.put((getattr(request, "request_id", 0), self.core.start(request, principal)))
             except Exception:  # noqa: BLE001 - the client went away or cancelled
                 pass
             finally:
@@ -175,12 +190,20 @@ class TransformsServicer(transforms_pb2_grpc.TransformsServiceServicer):
         if "transforms" not in self.auth.of_context(context).scopes:
             context.abort(grpc.StatusCode.PERMISSION_DENIED, "this token may not read transforms")
 
+    @staticmethod
+    def _read(context, read):
+        try:
+            return read()
+        except Exception as exc:  # noqa: BLE001 - the store is down or busy (a request cannot make a read fail)
+            log.error("reading pose revisions failed: %s", exc)
+            context.abort(grpc.StatusCode.UNAVAILABLE, f"the store could not be read ({type(exc).__name__}); retry later")
+
     def Subscribe(self, request, context):
         self._authorise(context)
         last = request.after_revision
         agents = list(request.agent_ids) or None
         while context.is_active() and not self.stopping.is_set():
-            revisions = self.store.pose_revisions_after(last, agents, limit=50)
+            revisions = self._read(context, lambda: self.store.pose_revisions_after(last, agents, limit=50))
             for revision in revisions:
                 yield pose_revision_message(revision)
                 last = revision.revision
@@ -189,7 +212,7 @@ class TransformsServicer(transforms_pb2_grpc.TransformsServiceServicer):
 
     def GetLatest(self, request, context):
         self._authorise(context)
-        latest = self.store.latest_pose_revision(list(request.agent_ids) or None)
+        latest = self._read(context, lambda: self.store.latest_pose_revision(list(request.agent_ids) or None))
         if latest is None:
             context.abort(grpc.StatusCode.NOT_FOUND, "no pose-graph revision yet (the SLAM worker has published none)")
         return pose_revision_message(latest)

@@ -2,6 +2,8 @@
 
 Pure functions: no gRPC, no SQL. Every check raises urbansg.errors.ValidationError naming the
 dotted field path, so the servicer can answer INVALID_ARGUMENT / RESOURCE_EXHAUSTED / OUT_OF_RANGE.
+Whatever passes here must also fit the store (integer column widths, text without NUL), so that a store
+error on an ingest write means the store is in trouble, not the message.
 """
 from __future__ import annotations
 
@@ -19,21 +21,48 @@ from urbansg.config import IngestSettings
 from urbansg.errors import ValidationError
 from urbansg.geometry import matrix_from_tq, rotation_error
 
-AGENT_ID = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
-MAX_INT64 = (1 << 63) - 1
+# Always used with fullmatch: "^...$" with match() also accepts a trailing "\n", a distinct agent in the store.
+AGENT_ID = re.compile(r"[A-Za-z0-9_.-]{1,64}")
+MAX_INT32 = (1 << 31) - 1  # sa.Integer columns (batch, n_points, n_static, n_dynamic, idx)
+MAX_INT64 = (1 << 63) - 1  # sa.BigInteger columns (seq, keyframe_seq, track_instance_id)
+MAX_DESCRIPTION_CHARS = 1000
 QUATERNION_TOLERANCE = 1e-6
 
 
 def check_agent_id(value: str, field: str) -> str:
-    if not AGENT_ID.match(value):
+    if not AGENT_ID.fullmatch(value):
         raise ValidationError(field, f"{value!r} is not 1-64 characters of A-Z a-z 0-9 _ . -")
     return value
 
 
-def _check_int64(value: int, field: str) -> int:
-    if value > MAX_INT64:
-        raise ValidationError(field, f"{value} exceeds 2^63-1")
+def _check_int(value: int, field: str, largest: int, column: str) -> int:
+    # the wire types are unsigned and wider than the signed columns: PostgreSQL's binary COPY would wrap
+    # 2^31 to -2^31 and DuckDB would fail the whole transaction, so refuse it here, naming the field
+    if value > largest:
+        raise ValidationError(field, f"{value} exceeds {largest}, the largest the store holds ({column})")
     return value
+
+
+def _check_int64(value: int, field: str) -> int:
+    return _check_int(value, field, MAX_INT64, "64-bit signed")
+
+
+def _check_int32(value: int, field: str) -> int:
+    return _check_int(value, field, MAX_INT32, "32-bit signed")
+
+
+def check_text(value: str, field: str) -> str:
+    """Text the store can hold: PostgreSQL refuses NUL in text (DuckDB stores it; refused on both alike).
+    Invalid UTF-8 never gets here: protobuf refuses it when parsing a string field."""
+    if "\x00" in value:
+        raise ValidationError(field, f"contains a NUL character (U+0000) at index {value.index(chr(0))}")
+    return value
+
+
+def check_description(value: str, field: str) -> str:
+    if len(value) > MAX_DESCRIPTION_CHARS:
+        raise ValidationError(field, f"longer than {MAX_DESCRIPTION_CHARS} characters")
+    return check_text(value, field)
 
 
 def _finite(value: float, field: str) -> float:
@@ -91,6 +120,7 @@ def point_bytes(msg, field: str, max_points: int, *, required: bool) -> tuple[in
         return 0, b"", None
     if count > max_points:
         raise ValidationError(f"{field}.point_count", f"{count} points exceed the limit of {max_points}", too_large=True)
+    _check_int32(count, f"{field}.point_count")  # the n_points columns, whatever max_points is configured to
     if len(xyzi) != 16 * count:
         raise ValidationError(f"{field}.xyzi", f"holds {len(xyzi)} bytes; {count} points need {16 * count} "
                                                "(little-endian float32 x, y, z, intensity)")
@@ -121,7 +151,13 @@ def _label(value: str, field: str, limits: IngestSettings) -> str:
         raise ValidationError(field, "must not be empty")
     if len(text) > limits.max_label_chars:
         raise ValidationError(field, f"longer than {limits.max_label_chars} characters")
-    return text
+    return check_text(text, field)
+
+
+def _camera_id(value: str, field: str, limits: IngestSettings) -> str:
+    if len(value) > limits.max_label_chars:  # part of a track's key: as short as a label
+        raise ValidationError(field, f"longer than {limits.max_label_chars} characters")
+    return check_text(value, field)
 
 
 def _score(value: float, field: str) -> float:
@@ -158,7 +194,8 @@ def _static(msg, field: str, limits: IngestSettings) -> StaticObservationRecord:
     if box is None and count == 0:
         raise ValidationError(f"{field}.box", "required when no points are given")
     position = box.center if box else tuple(float(v) for v in np.frombuffer(xyzi, "<f4").reshape(-1, 4)[:, :3].mean(0))
-    return StaticObservationRecord(label, score, position, box, count, xyzi or None, msg.camera_id)
+    camera_id = _camera_id(msg.camera_id, f"{field}.camera_id", limits)
+    return StaticObservationRecord(label, score, position, box, count, xyzi or None, camera_id)
 
 
 def _dynamic(msg, field: str, limits: IngestSettings) -> DynamicObservationRecord:
@@ -166,7 +203,8 @@ def _dynamic(msg, field: str, limits: IngestSettings) -> DynamicObservationRecor
         raise ValidationError(f"{field}.centroid", "required")
     stamp = _finite(msg.stamp, f"{field}.stamp")
     return DynamicObservationRecord(
-        _check_int64(msg.track_instance_id, f"{field}.track_instance_id"), msg.camera_id,
+        _check_int64(msg.track_instance_id, f"{field}.track_instance_id"),
+        _camera_id(msg.camera_id, f"{field}.camera_id", limits),
         _label(msg.label, f"{field}.label", limits), _score(msg.score, f"{field}.score"),
         _vector(msg.centroid, f"{field}.centroid"),
         _box(msg.box, f"{field}.box") if msg.HasField("box") else None, stamp if stamp > 0 else None)
@@ -175,12 +213,14 @@ def _dynamic(msg, field: str, limits: IngestSettings) -> DynamicObservationRecor
 def observation_batch_record(msg, limits: IngestSettings) -> ObservationBatchRecord:
     agent_id = check_agent_id(msg.agent_id, "observations.agent_id")
     keyframe_seq = _check_int64(msg.keyframe_seq, "observations.keyframe_seq")
+    batch = _check_int32(msg.batch, "observations.batch")
     total = len(msg.static_objects) + len(msg.dynamic_objects)
     if total > limits.max_observations:
         raise ValidationError("observations", f"{total} observations exceed the limit of {limits.max_observations}",
                               too_large=True)
+    _check_int32(total, "observations")  # the n_static, n_dynamic and idx columns, whatever the limit is
     static = tuple(_static(o, f"observations.static_objects[{i}]", limits) for i, o in enumerate(msg.static_objects))
     dynamic = tuple(_dynamic(o, f"observations.dynamic_objects[{i}]", limits)
                     for i, o in enumerate(msg.dynamic_objects))
     digest = hashlib.sha256(msg.SerializeToString(deterministic=True)).hexdigest()
-    return ObservationBatchRecord(agent_id, keyframe_seq, msg.batch, static, dynamic, digest)
+    return ObservationBatchRecord(agent_id, keyframe_seq, batch, static, dynamic, digest)

@@ -3,7 +3,9 @@
 Handlers enqueue and wait for their record's future; the writer thread takes up to
 ``batch_max`` queued records, commits them in one transaction, and resolves the futures only
 after the commit. A group that fails as a whole is retried record by record, so one poisoned
-record cannot take the others down with it.
+record cannot take the others down with it. A record the store refuses for its own data resolves to a
+ValidationError (INVALID_ARGUMENT: resending it cannot help); any other store failure stays the
+exception itself (UNAVAILABLE: a resend may succeed once the store recovers).
 """
 from __future__ import annotations
 
@@ -13,8 +15,14 @@ import threading
 import time
 from concurrent.futures import Future
 
-from graph_store.records import WriteOutcome
+import duckdb
+import psycopg
+import pyarrow as pa
+import sqlalchemy as sa
+
+from graph_store.records import KeyframeRecord, WriteOutcome
 from graph_store.store import Store
+from urbansg.errors import ValidationError
 
 log = logging.getLogger(__name__)
 IDLE_CHECKPOINT_S = 1.0  # checkpoint after this long without writes
@@ -22,6 +30,35 @@ IDLE_CHECKPOINT_S = 1.0  # checkpoint after this long without writes
 
 class Overloaded(Exception):
     """The write queue stayed full; the caller should answer RESOURCE_EXHAUSTED."""
+
+
+# Driver errors that mean "this data does not fit" (SQLSTATE class 22 and its DuckDB counterparts, values Arrow
+# cannot convert): the same data fails the same way every time.
+_DATA_ERRORS = (duckdb.DataError, psycopg.DataError, pa.ArrowInvalid, OverflowError)
+# Constraint violations that depend on the row alone. Unique and foreign-key violations are left out: on
+# PostgreSQL another writer may have raced this one, and a resend is then decided afresh (DUPLICATE, ...).
+_ROW_CONSTRAINTS = (psycopg.errors.CheckViolation, psycopg.errors.NotNullViolation)
+_DUCKDB_ROW_CONSTRAINTS = ("Constraint Error: CHECK constraint", "Constraint Error: NOT NULL constraint")
+
+
+def _driver_error(exc: BaseException) -> BaseException:
+    """The driver's own exception (SQLAlchemy wraps those of statements it runs; bulk inserts raise them bare)."""
+    return exc.orig if isinstance(exc, sa.exc.StatementError) and exc.orig is not None else exc
+
+
+def refused_for_its_data(exc: BaseException) -> bool:
+    """True when a store exception was caused by the values written, not by the store's state."""
+    cause = _driver_error(exc)
+    if isinstance(cause, _DATA_ERRORS + _ROW_CONSTRAINTS):
+        return True
+    return isinstance(cause, duckdb.ConstraintException) and str(cause).startswith(_DUCKDB_ROW_CONSTRAINTS)
+
+
+def store_refusal(exc: BaseException, field: str) -> ValidationError:
+    """The ValidationError to answer for a store exception caused by the data of ``field``."""
+    cause = _driver_error(exc)
+    detail = (str(cause).strip().splitlines() or [""])[0]
+    return ValidationError(field, f"the store cannot hold this value ({type(cause).__name__}: {detail})")
 
 
 class IngestWriter:
@@ -106,4 +143,7 @@ class IngestWriter:
         try:
             return self.store.write_ingest([record])[0]
         except Exception as exc:  # noqa: BLE001 - reported to that record's caller only
+            if refused_for_its_data(exc):
+                log.warning("the store refused a record for its data: %s", exc)
+                return store_refusal(exc, "keyframe" if isinstance(record, KeyframeRecord) else "observations")
             return exc

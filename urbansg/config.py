@@ -24,7 +24,17 @@ class IngestSettings(BaseModel):
     max_past_s: float = Field(10 * 365 * 86400.0, description="keyframe stamps older than this are OUT_OF_RANGE")
     rotation_tolerance: float = Field(1e-4, description="max |R^T R - I| and |det R - 1| for a proper rotation")
     server_deadline_s: float = Field(10.0, description="deadline applied to a call that brings none")
-    max_concurrent_rpcs: int = Field(64, description="further calls get RESOURCE_EXHAUSTED at once")
+    max_ingest_calls: int = Field(64, description="concurrent RegisterAgent/Submit/Stream calls; further ones get RESOURCE_EXHAUSTED at once")
+    max_ingest_calls_per_caller: int = Field(16, description="... of which one token (or, insecure, one connection) may hold")
+    max_query_calls: int = Field(16, description="concurrent query and GetLatest calls (their own slots: never ingest's)")
+    max_query_calls_per_caller: int = Field(8, description="... of which one token may hold")
+    max_subscriptions: int = Field(32, description="concurrent Transforms.Subscribe and SubscribeEvents streams")
+    max_subscriptions_per_caller: int = Field(4, description="... of which one token may hold")
+    max_open_calls: int = Field(16, description="concurrent unauthenticated health checks")
+    max_open_streams: int = Field(8, description="concurrent unauthenticated streams (health watches, reflection)")
+    open_stream_max_s: float = Field(300.0, description="an unauthenticated stream is closed after this long")
+    open_stream_idle_s: float = Field(30.0, description="a reflection stream that sends nothing this long is closed")
+    idle_stream_s: float = Field(600.0, description="a request stream (ingest Stream) that sends nothing this long is closed")
     write_queue_size: int = Field(512, description="messages waiting for the writer; beyond it RESOURCE_EXHAUSTED")
     write_batch_max: int = Field(64, description="messages committed together in one transaction")
     queue_wait_s: float = Field(0.5, description="how long a full write queue may block a caller before RESOURCE_EXHAUSTED")
@@ -33,6 +43,13 @@ class IngestSettings(BaseModel):
 class QuerySettings(BaseModel):
     statement_timeout_s: float = Field(30.0, description="read-only SQL statement timeout")
     max_rows: int = Field(10_000, description="most rows returned by a read-only SQL query")
+    sql_reader_url: str | None = Field(None, description="PostgreSQL login for user SQL (default: the store URL as "
+                                                         "user urbansg_sql_reader, no password); see docs/SECURITY.md")
+
+
+class StoreSettings(BaseModel):
+    duckdb_memory_limit: str = Field("4GB", description="DuckDB's memory cap in the server process (DuckDB's own "
+                                                        "default is 80 % of RAM); spills to its temp directory beyond")
 
 
 class Settings(BaseSettings):
@@ -50,6 +67,7 @@ class Settings(BaseSettings):
     data: Path | None = Field(None, description="folder of the shared real data (KITTI, OSM) for tests and demos")
     ingest: IngestSettings = IngestSettings()
     query: QuerySettings = QuerySettings()
+    store: StoreSettings = StoreSettings()
 
 
 def load_settings(**overrides) -> Settings:

@@ -241,19 +241,30 @@ def test_transforms_are_streamed_to_subscribers(server):
     assert transforms.GetLatest(transforms_pb2.GetLatestRequest(), timeout=5).revision == rev
 
 
-def test_overload_gets_resource_exhausted_quickly(start_server):
+def test_ingest_overload_gets_resource_exhausted_quickly_and_subscriptions_never_take_its_slots(start_server):
     import time
 
-    _, address = start_server(max_concurrent_rpcs=1)
+    _, address = start_server(max_ingest_calls=1)
     transforms = transforms_pb2_grpc.TransformsServiceStub(channel_for(address, READER_TOKEN))
-    held = transforms.Subscribe(transforms_pb2.SubscribeTransformsRequest(), timeout=30)
-    time.sleep(0.3)  # the subscription now occupies the only slot
+    subscription = transforms.Subscribe(transforms_pb2.SubscribeTransformsRequest(), timeout=30)
+    time.sleep(0.3)
+    register(address)  # a subscription holds no ingest slot (gRPC's one shared limit let it lock agents out)
+    quiet = threading.Event()
+
+    def silent():  # an idle ingest stream: it holds the only ingest slot
+        quiet.wait(30)
+        yield from ()
+
+    held = stub(address).Stream(silent(), timeout=30)
+    time.sleep(0.5)
     started = time.monotonic()
     with pytest.raises(grpc.RpcError) as info:
         register(address)
     assert info.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
     assert time.monotonic() - started < 2.0
+    quiet.set()
     held.cancel()
+    subscription.cancel()
 
 
 def test_oversize_message_is_resource_exhausted(start_server):
@@ -267,6 +278,7 @@ def test_oversize_message_is_resource_exhausted(start_server):
 
 def test_tls_with_tokens(tmp_path):
     import subprocess
+    import time
 
     from graph_store.migrate import upgrade_to_head
     from helpers import make_settings
@@ -289,6 +301,14 @@ def test_tls_with_tokens(tmp_path):
         with pytest.raises(grpc.RpcError) as info:  # a plaintext client cannot talk to the TLS port
             stub(address).RegisterAgent(ingest_pb2.RegisterAgentRequest(agent_id="a1"), timeout=3)
         assert info.value.code() == grpc.StatusCode.UNAVAILABLE
+        other_key, other_cert = tmp_path / "other-key.pem", tmp_path / "other-cert.pem"
+        subprocess.run(["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", str(other_key), "-out",
+                        str(other_cert), "-days", "1", "-subj", "/CN=localhost"], check=True, capture_output=True)
+        started = time.monotonic()  # the wrong root certificate is reported at once, not after the deadline
+        with AgentClient(address, "a1", TOKENS["a1"], root_certificates=other_cert.read_bytes()) as client:
+            with pytest.raises(grpc.RpcError, match="CERTIFICATE_VERIFY_FAILED"):
+                client.register(timeout=30)
+        assert time.monotonic() - started < 10
     finally:
         server.stop(grace_s=1.0)
     with open_store(url) as store:

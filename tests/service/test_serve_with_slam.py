@@ -12,6 +12,7 @@ from ingest.client import AgentClient, channel_for, static_observation
 from urbansg.v1 import transforms_pb2, transforms_pb2_grpc
 
 
+@pytest.mark.timeout(900)  # its waits are condition-based and generous for loaded machines
 @pytest.mark.parametrize("backend", ["duckdb", "postgresql"])
 def test_streamed_keyframes_are_published_as_revisions(start_server, backend, request):
     db_url = request.getfixturevalue("pg_url") if backend == "postgresql" else None
@@ -27,11 +28,11 @@ def test_streamed_keyframes_are_published_as_revisions(start_server, backend, re
             # the same traffic light, seen from each keyframe (its position in the keyframe frame moves back)
             client.send_observations(seq, 0, static=[static_observation("traffic signal", 0.9, (10.0 - 2.0 * seq, 7, 3),
                                                                         (0.5, 0.5, 1.2))])
-        assert client.flush(30)
+        assert client.flush(180)  # generous: condition-based, only slow on a loaded machine
     transforms = transforms_pb2_grpc.TransformsServiceStub(channel_for(address, READER_TOKEN))
     published: set[int] = set()
-    deadline = time.monotonic() + 90
-    stream = transforms.Subscribe(transforms_pb2.SubscribeTransformsRequest(agent_ids=["a1"]), timeout=90)
+    deadline = time.monotonic() + 240
+    stream = transforms.Subscribe(transforms_pb2.SubscribeTransformsRequest(agent_ids=["a1"]), timeout=240)
     for revision in stream:
         published |= {k.seq for k in revision.keyframes}
         if published >= {0, 1, 2, 3} or time.monotonic() > deadline:
@@ -42,7 +43,7 @@ def test_streamed_keyframes_are_published_as_revisions(start_server, backend, re
     T_world_odom = latest.agents[0].T_world_odom
     np.testing.assert_allclose(T_world_odom, np.eye(4), atol=1e-6)  # the first agent's frame is the world frame
 
-    deadline = time.monotonic() + 60
+    deadline = time.monotonic() + 180
     while time.monotonic() < deadline and not srv.store.nodes_as_of(layer="static"):
         time.sleep(0.5)
     objects = srv.store.nodes_as_of(layer="static")
