@@ -16,7 +16,7 @@ from graph_store.store import Store
 from ingest.admission import AdmissionInterceptor, thread_pool_size
 from ingest.auth import Authenticator, TokenRegistry, is_loopback as _is_loopback, require_safe_binding
 from ingest.servicers import IngestCore, IngestServicer, TransformsServicer
-from ingest.workers import scene_graph_builder, slam_worker
+from ingest.workers import WorkerSupervisor, scene_graph_builder, slam_worker
 from ingest.writer import IngestWriter
 from urbansg.config import Settings
 from urbansg.errors import UrbansgError
@@ -75,6 +75,7 @@ class IngestServer:
         reflection.enable_server_reflection((*self.service_names, health.SERVICE_NAME, reflection.SERVICE_NAME),
                                             self.server)
         self.port = _bind(self.server, settings)
+        self.supervisor: WorkerSupervisor | None = None  # made by start(): it restarts failed workers
         self.workers = [make(store, self.stopping) for enabled, make in
                         ((settings.slam, slam_worker), (settings.scenegraph, scene_graph_builder)) if enabled]
         if self.port == 0:
@@ -83,10 +84,14 @@ class IngestServer:
     def start(self) -> "IngestServer":
         self.writer.start()
         self.server.start()
-        for worker in self.workers:
-            worker.start()
         for name in ("", *self.service_names):
             self.health.set(name, health_pb2.HealthCheckResponse.SERVING)
+
+        def report_workers(all_alive: bool) -> None:  # overall health: NOT_SERVING while a hosted worker is down
+            status = health_pb2.HealthCheckResponse
+            self.health.set("", status.SERVING if all_alive else status.NOT_SERVING)
+
+        self.supervisor = WorkerSupervisor(self.workers, self.stopping, report_workers).start()
         log.info("urbansg serving on port %d (%s)", self.port, self.store.url)
         return self
 
@@ -95,6 +100,8 @@ class IngestServer:
         self.health.enter_graceful_shutdown()
         self.stopping.set()
         self.server.stop(grace_s).wait()
+        if self.supervisor is not None:  # no restarts from here on
+            self.supervisor.stop()
         for worker in self.workers:
             worker.stop()
         self.writer.stop()

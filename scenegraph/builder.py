@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 from graph_store import scene_inputs as inputs
 from graph_store.scene_inputs import BuilderProgress
 from graph_store.scene_writer import GraphRevisionWriter
+from graph_store.worker_lock import worker_lock
 from scenegraph.builder_state import (BuilderState, keyframe_infos, loop_links, moved, restore, static_observation,
                                       tracks_of)
 from scenegraph.builder_sync import LazyRevision, sync_links, sync_map, sync_roads, sync_tracks, write_fusion_diff
@@ -196,19 +197,25 @@ class SceneGraphBuilder:
 
 
 def run_builder(store_url: str, stop_event: threading.Event | None = None, poll_s: float | None = None,
-                config: SceneGraphConfig = SceneGraphConfig()) -> None:
+                config: SceneGraphConfig = SceneGraphConfig(), wait: bool = False) -> None:
     """Run the builder until ``stop_event`` is set (the entry point of ``urbansg scenegraph``)."""
     from graph_store import open_store
 
     stop_event = stop_event or threading.Event()
     with open_store(store_url) as store:
-        run_builder_on(store, stop_event, poll_s, config)
+        run_builder_on(store, stop_event, poll_s, config, wait)
 
 
 def run_builder_on(store, stop_event: threading.Event, poll_s: float | None = None,
-                   config: SceneGraphConfig = SceneGraphConfig()) -> None:
-    """The builder loop on an open Store (``urbansg serve`` hosts it this way on DuckDB)."""
-    poll = config.builder.poll_s if poll_s is None else poll_s
+                   config: SceneGraphConfig = SceneGraphConfig(), wait: bool = False) -> None:
+    """The builder loop on an open Store (``urbansg serve`` hosts it this way on DuckDB), holding the store's
+    scene-graph lock (``wait``: for it to be free)."""
+    with worker_lock(store, "scenegraph", wait=wait, stop=stop_event) as held:
+        if held:
+            _loop(store, stop_event, config.builder.poll_s if poll_s is None else poll_s, config)
+
+
+def _loop(store, stop_event: threading.Event, poll: float, config: SceneGraphConfig) -> None:
     builder = SceneGraphBuilder(store, config)
     while not stop_event.is_set():
         try:

@@ -10,8 +10,12 @@ def register(app: typer.Typer) -> None:
     @app.command("scenegraph")
     def scenegraph_cmd(db: Optional[str] = typer.Option(None, help="store URL (default: URBANSG_DB)"),
                        once: bool = typer.Option(False, "--once", help="bring the graph up to date once and exit"),
-                       poll_s: float = typer.Option(1.0, help="idle wait between steps (seconds)")) -> None:
-        """Keep the scene graph current under pose revisions and observations (restart-safe)."""
+                       poll_s: float = typer.Option(1.0, help="idle wait between steps (seconds)"),
+                       wait: bool = typer.Option(False, "--wait",
+                                                 help="if another builder runs on the store, wait for it to stop"),
+                       ) -> None:
+        """Keep the scene graph current under pose revisions and observations (restart-safe).
+        One per store: a second one is refused, or waits with --wait."""
         import logging
         import signal
         import threading
@@ -22,16 +26,19 @@ def register(app: typer.Typer) -> None:
         url = load_settings(db=db).db
         if once:
             from graph_store import open_store
+            from graph_store.worker_lock import worker_lock
             from scenegraph.builder import SceneGraphBuilder
 
-            with open_store(url) as store:
+            with open_store(url) as store, worker_lock(store, "scenegraph", wait=wait):
                 report = SceneGraphBuilder(store).step()
             typer.echo(f"revisions {list(report.revisions)}  events {report.events}  "
                        f"placed {report.observations_placed}  keyframes moved {report.keyframes_moved}")
             return
         from scenegraph.builder import run_builder
+        from urbansg.lifeline import exit_with_parent
 
         stop = threading.Event()
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, lambda *_: stop.set())
-        run_builder(url, stop, poll_s)
+        exit_with_parent()  # when `urbansg serve` started this process
+        run_builder(url, stop, poll_s, wait=wait)

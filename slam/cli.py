@@ -23,20 +23,25 @@ def register(app: typer.Typer) -> None:
     @app.command("slam")
     def slam_cmd(db: Optional[str] = typer.Option(None, help="store URL (default: URBANSG_DB)"),
                  config: Optional[str] = typer.Option(None, help="SlamConfig as a JSON file (defaults otherwise)"),
+                 wait: bool = typer.Option(False, "--wait",
+                                           help="if another SLAM worker runs on the store, wait for it to stop"),
                  ) -> None:
-        """Run the collaborative SLAM worker until SIGTERM/SIGINT (restart-safe: it resumes from the store)."""
+        """Run the collaborative SLAM worker until SIGTERM/SIGINT (restart-safe: it resumes from the store).
+        One per store: a second one is refused, or waits with --wait."""
         import logging
         import signal
         import threading
 
         from slam.worker import run_worker
         from urbansg.config import load_settings
+        from urbansg.lifeline import exit_with_parent
 
         logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
         stop = threading.Event()
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, lambda *_: stop.set())
-        run_worker(load_settings(db=db), stop, _config(config))
+        exit_with_parent()  # when `urbansg serve` started this process
+        run_worker(load_settings(db=db), stop, _config(config), wait)
 
     @export_app.command("trajectories")
     def export_trajectories_cmd(db: Optional[str] = typer.Option(None, help="store URL (default: URBANSG_DB)"),

@@ -17,6 +17,7 @@ import numpy as np
 
 from graph_store import slam_tables
 from graph_store.records import AgentTransformRecord, KeyframePoseRecord, KeyframeRecord
+from graph_store.worker_lock import worker_lock
 from slam.config import SlamConfig
 from slam.engine import LoopEdge, SlamEngine
 
@@ -135,7 +136,13 @@ class SlamWorker:
         moved = ~np.isfinite(dt) | (dt > self.config.publish_min_t) | (dr > self.config.publish_min_r)
         return np.flatnonzero(moved)
 
-    def run(self, stop_event: threading.Event) -> None:
+    def run(self, stop_event: threading.Event, wait: bool = False) -> None:
+        """Run until ``stop_event`` is set, holding the store's SLAM lock (``wait``: for it to be free)."""
+        with worker_lock(self.store, "slam", wait=wait, stop=stop_event) as held:
+            if held:
+                self._loop(stop_event)
+
+    def _loop(self, stop_event: threading.Event) -> None:
         replayed = self.restore()
         log.info("slam worker: replayed %d keyframes, continuing after arrival %d", replayed, self.last_arrival)
         while not stop_event.is_set():
@@ -154,11 +161,12 @@ def _labels(k: KeyframeRecord) -> np.ndarray | None:
     return None if k.scan_labels is None else np.frombuffer(k.scan_labels, dtype="<u4")
 
 
-def run_worker(settings_or_url, stop_event: threading.Event | None = None, config: SlamConfig | None = None) -> None:
+def run_worker(settings_or_url, stop_event: threading.Event | None = None, config: SlamConfig | None = None,
+               wait: bool = False) -> None:
     """Run the worker until ``stop_event`` is set (the entry point of ``urbansg slam``)."""
     from graph_store import open_store
 
     url = settings_or_url if isinstance(settings_or_url, str) else settings_or_url.db
     stop_event = stop_event or threading.Event()
     with open_store(url) as store:
-        SlamWorker(store, config or SlamConfig()).run(stop_event)
+        SlamWorker(store, config or SlamConfig()).run(stop_event, wait)

@@ -1,0 +1,137 @@
+"""One SLAM worker and one scene-graph builder per store at a time.
+
+Two workers of one role on one store would each publish revisions from their own state and interleave them.
+PostgreSQL: a session-level advisory lock on a fixed key per role, held on a dedicated connection for the
+worker's lifetime (the server drops it when that connection or its process dies). DuckDB: only one process can
+open the file anyway, so a process-wide registry (keyed by the database file) covers the rest.
+"""
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+import socket
+import threading
+import time
+from contextlib import contextmanager
+from typing import Iterator
+
+import sqlalchemy as sa
+
+from graph_store.engine import duckdb_path
+from urbansg.errors import WorkerLockedError
+
+log = logging.getLogger(__name__)
+
+ROLES = {"slam": "SLAM worker", "scenegraph": "scene-graph builder"}
+
+
+def advisory_key(role: str) -> int:
+    """A fixed, positive 63-bit key per role (pg_try_advisory_lock takes a bigint)."""
+    return int.from_bytes(hashlib.sha256(f"urbansg:{role}".encode()).digest()[:8], "big") >> 1
+
+
+def _describe_self() -> str:
+    return f"pid {os.getpid()} on {socket.gethostname()}, thread {threading.current_thread().name}"
+
+
+class _PostgresLock:
+    def __init__(self, store, role: str):
+        self.store, self.role, self.key = store, role, advisory_key(role)
+        self.conn: sa.Connection | None = None
+
+    def try_acquire(self) -> bool:
+        self.conn = self.store.engine.connect().execution_options(isolation_level="AUTOCOMMIT")
+        try:
+            if self.conn.execute(sa.text("SELECT pg_try_advisory_lock(:key)"), {"key": self.key}).scalar():
+                # names the holder in the message a second worker prints (application_name: at most 63 bytes)
+                name = f"urbansg {self.role}: {_describe_self()}"[:63]
+                self.conn.execute(sa.text("SELECT set_config('application_name', :name, false)"), {"name": name})
+                return True
+        except BaseException:
+            self.release()
+            raise
+        self.conn.close()  # holds nothing: back into the pool
+        self.conn = None
+        return False
+
+    def holder(self) -> str:
+        with self.store.engine.connect() as conn:
+            row = conn.execute(sa.text(
+                "SELECT a.pid, a.application_name, a.client_addr, a.backend_start FROM pg_locks l "
+                "JOIN pg_stat_activity a ON a.pid = l.pid "
+                "WHERE l.locktype = 'advisory' AND l.granted AND l.objsubid = 1 "
+                "AND l.database = (SELECT oid FROM pg_database WHERE datname = current_database()) "
+                "AND l.classid::bigint = :hi AND l.objid::bigint = :lo"),
+                {"hi": self.key >> 32, "lo": self.key & 0xFFFFFFFF}).first()
+        if row is None:
+            return "a session that has just let go (try again)"
+        since = row.backend_start.strftime("%Y-%m-%d %H:%M:%S") if row.backend_start else "?"
+        return (f"'{row.application_name or 'unnamed'}' (PostgreSQL backend {row.pid}, "
+                f"client {row.client_addr or 'local socket'}, since {since})")
+
+    def release(self) -> None:
+        if self.conn is not None:
+            self.conn.invalidate()  # closes the session, which ends the lock; never back into the pool
+            self.conn.close()
+            self.conn = None
+
+
+_held_in_process: dict[tuple[str, str], str] = {}
+_registry_lock = threading.Lock()
+
+
+class _ProcessLock:
+    def __init__(self, store, role: str):
+        path = duckdb_path(store.url)
+        self.key = (os.path.realpath(path) if path else f"memory:{id(store)}", role)
+
+    def try_acquire(self) -> bool:
+        with _registry_lock:
+            if self.key in _held_in_process:
+                return False
+            _held_in_process[self.key] = f"{_describe_self()}, since {time.strftime('%H:%M:%S')}"
+            return True
+
+    def holder(self) -> str:
+        with _registry_lock:
+            return _held_in_process.get(self.key, "a worker that has just let go (try again)")
+
+    def release(self) -> None:
+        with _registry_lock:
+            _held_in_process.pop(self.key, None)
+
+
+@contextmanager
+def worker_lock(store, role: str, *, wait: bool = False, stop: threading.Event | None = None,
+                poll_s: float = 1.0) -> Iterator[bool]:
+    """Hold the store's lock for ``role`` ('slam' | 'scenegraph') over the body.
+
+    Taken: yields True. Held by another worker: raises WorkerLockedError at once, or with ``wait`` polls
+    every ``poll_s`` until it is free (yields True) or ``stop`` is set (yields False: do not run).
+    """
+    lock = _PostgresLock(store, role) if store.dialect == "postgresql" else _ProcessLock(store, role)
+    what = ROLES[role]
+    if not _acquire(lock, role, wait, stop or threading.Event(), poll_s):
+        yield False
+        return
+    log.info("this %s holds the %s lock of %s", what, role, store.url.rsplit("@", 1)[-1])
+    try:
+        yield True
+    finally:
+        lock.release()
+
+
+def _acquire(lock, role: str, wait: bool, stop: threading.Event, poll_s: float) -> bool:
+    what = ROLES[role]
+    if lock.try_acquire():
+        return True
+    if not wait:
+        raise WorkerLockedError(f"the {role} lock of this store is held by {lock.holder()}: another {what} "
+                                f"already runs on it. Stop that one first (one per store), or start this one "
+                                f"with --wait to take over when it stops")
+    log.info("waiting for the %s lock of this store (another %s holds it: %s)", role, what, lock.holder())
+    while not stop.wait(poll_s):
+        if lock.try_acquire():
+            return True
+    return False
