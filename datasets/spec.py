@@ -16,7 +16,7 @@ from urllib.parse import parse_qsl
 
 from datasets.base import DatasetError, FrameSource
 
-_INT_KEYS = {"seed", "agents", "frames", "cameras", "width", "height", "blocks", "nthreads"}
+_INT_KEYS = {"seed", "agents", "frames", "cameras", "width", "height", "blocks", "nthreads", "mask_stride"}
 _FLOAT_KEYS = {"hfov", "speed", "stagger", "corner_accel"}
 
 
@@ -35,6 +35,8 @@ def parse_spec(spec: str) -> DatasetSpec:
             options[key] = int(value)
         elif key in _FLOAT_KEYS:
             options[key] = float(value)
+        elif key == "routes":
+            options[key] = value
         elif key == "trajectory":
             options.setdefault("trajectories", []).append(value)
         else:
@@ -83,7 +85,8 @@ def build_simulation(spec: str, **opts):
         camera_hfov_deg=float(o.get("hfov", 90.0)), speed=float(o.get("speed", 8.0)),
         stagger_s=float(o.get("stagger", 3.0)), corner_accel=float(o.get("corner_accel", 3.0)),
         trajectories=tuple(o.get("trajectories", ())),
-        nthreads=int(o.get("nthreads", 0)),
+        nthreads=int(o.get("nthreads", 0)), mask_stride=int(o.get("mask_stride", 4)),
+        routes=str(o.get("routes", "auto")),
     )
     return Simulation(world, config)
 

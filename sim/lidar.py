@@ -11,7 +11,7 @@ import numpy as np
 
 from datasets import classes as C
 from datasets.classes import pack_labels
-from sim.raycast import WorldCaster
+from sim.raycast import WorldCaster, rotate
 
 # rough diffuse reflectivity per class, so intensity carries some meaning
 REFLECTIVITY = {C.ROAD: 0.15, C.SIDEWALK: 0.25, C.BUILDING: 0.4, C.VEGETATION: 0.5, C.TRUNK: 0.3, C.POLE: 0.6,
@@ -50,6 +50,7 @@ class Lidar:
         self.caster = caster
         self.model = model
         self._dirs = model.directions()
+        self._dirs32 = self._dirs.astype(np.float32)
         self._refl = np.zeros(256, np.float32)
         for k, v in REFLECTIVITY.items():
             self._refl[k] = v
@@ -57,7 +58,7 @@ class Lidar:
     def sweep(self, T_world_lidar: np.ndarray, t: float, rng: np.random.Generator) -> Sweep:
         m = self.model
         R = T_world_lidar[:3, :3]
-        dirs_w = (self._dirs @ R.T).astype(np.float32)
+        dirs_w = rotate(self._dirs32, R)
         hits = self.caster.cast(T_world_lidar[:3, 3], dirs_w, t)
         r = hits.t.astype(np.float64)
         keep = np.isfinite(r) & (r <= m.max_range) & (r >= m.min_range)

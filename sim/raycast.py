@@ -10,6 +10,18 @@ from sim.geometry import Mesh, MeshBuilder
 from sim.world import World
 
 
+def rotate(dirs: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """(N,3) float32 ``dirs @ R.T`` without BLAS (a multi-threaded BLAS call for an (N,3)x(3,3) product
+    costs tens of ms on a busy machine; this is nine vectorised multiply-adds)."""
+    R = np.asarray(R, np.float32)
+    d = np.asarray(dirs, np.float32)
+    out = np.empty((len(d), 3), np.float32)
+    x, y, z = d[:, 0], d[:, 1], d[:, 2]
+    for i in range(3):
+        out[:, i] = R[i, 0] * x + R[i, 1] * y + R[i, 2] * z
+    return out
+
+
 @dataclass(frozen=True)
 class Hits:
     t: np.ndarray  # (N,) distance along the (unit) ray, inf = no hit
@@ -29,7 +41,7 @@ class _Scene:
         if not len(self.mesh.triangles):
             n = len(rays)
             return np.full(n, np.inf, np.float32), np.zeros(n, np.int64), np.zeros((n, 3), np.float32)
-        ans = self.scene.cast_rays(o3d.core.Tensor(rays), nthreads=nthreads)
+        ans = self.scene.cast_rays(o3d.core.Tensor.from_numpy(rays), nthreads=nthreads)
         prim = ans["primitive_ids"].numpy().astype(np.int64)
         return ans["t_hit"].numpy(), prim, ans["primitive_normals"].numpy()
 
@@ -45,6 +57,44 @@ class WorldCaster:
         self.ego_clearance = ego_clearance
         self.static = _Scene(world.mesh)
         self.actors = ActorTable(world.actors)
+        self._dyn_cache: tuple | None = None  # (t, near actor indices, _Scene): one frame's sensors share it
+        self._static_corners: dict = {}
+
+    def object_corners(self, t: float, exclude_kinds=frozenset({"building"})) -> np.ndarray:
+        """(N,8,3) world box corners of the static objects (kinds not excluded) and of every actor at time t."""
+        key = frozenset(exclude_kinds)
+        if key not in self._static_corners:
+            from sim.geometry import box_corners
+
+            self._static_corners[key] = np.array([box_corners(o.center, o.size, o.yaw) for o in self.world.objects
+                                                  if o.kind not in key]).reshape(-1, 8, 3)
+        static = self._static_corners[key]
+        if not len(self.world.actors):
+            return static
+        xy, yaw = self.actors.states(t)
+        size = self.actors.size
+        local = _UNIT_BOX[None] * size[:, None, :]
+        c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
+        x = c * local[..., 0] - s * local[..., 1] + xy[:, :1]
+        y = s * local[..., 0] + c * local[..., 1] + xy[:, 1:]
+        z = local[..., 2] + size[:, 2:3] / 2
+        return np.concatenate([static, np.stack([x, y, z], -1)], axis=0)
+
+    def _actor_scene(self, t: float, center: np.ndarray) -> _Scene:
+        """The actors near ``center`` at time t as a small scene; rebuilt only when t or that set changes
+        (the LiDAR and the cameras of one frame share one)."""
+        if not len(self.world.actors):
+            near = np.zeros(0, np.int64)
+        else:
+            xy, _ = self.actors.states(t)
+            d = np.hypot(xy[:, 0] - center[0], xy[:, 1] - center[1])
+            near = np.flatnonzero((d <= self.actor_radius) & (d >= self.ego_clearance))
+        c = self._dyn_cache
+        if c is not None and c[0] == t and np.array_equal(c[1], near):
+            return c[2]
+        scene = _Scene(self.actor_mesh(t, center))
+        self._dyn_cache = (t, near, scene)
+        return scene
 
     def actor_mesh(self, t: float, center: np.ndarray) -> Mesh:
         if not len(self.world.actors):
@@ -54,13 +104,16 @@ class WorldCaster:
         near = np.flatnonzero((d <= self.actor_radius) & (d >= self.ego_clearance))
         return _boxes_mesh(xy[near], yaw[near], self.actors.size[near], self.actors.semantic[near], self.actors.ids[near])
 
-    def cast(self, origins: np.ndarray, directions: np.ndarray, t: float) -> Hits:
-        """origins (N,3) or (3,), unit directions (N,3), world frame."""
+    def cast(self, origins: np.ndarray, directions: np.ndarray, t: float, normals: bool = True) -> Hits:
+        """origins (N,3) or (3,), unit directions (N,3), world frame. ``normals=False``: cos_incidence is
+        not computed (zeros; cameras do not need it)."""
         directions = np.asarray(directions, np.float32)
-        origins = np.broadcast_to(np.asarray(origins, np.float32), directions.shape)
-        rays = np.ascontiguousarray(np.hstack([origins, directions]), dtype=np.float32)
+        rays = np.empty((len(directions), 6), np.float32)
+        rays[:, :3] = np.asarray(origins, np.float32)
+        rays[:, 3:] = directions
+        origin0 = rays[0, :3].astype(np.float64) if len(rays) else np.zeros(3)
         t_s, prim_s, n_s = self.static.cast(rays, self.nthreads)
-        dyn = _Scene(self.actor_mesh(t, origins[0].astype(np.float64)))
+        dyn = self._actor_scene(t, origin0)
         t_d, prim_d, n_d = dyn.cast(rays, self.nthreads)
         use_d = t_d < t_s
         t_hit = np.where(use_d, t_d, t_s)
@@ -73,8 +126,10 @@ class WorldCaster:
         if use_d.any():
             semantic[use_d] = dyn.mesh.semantic[prim_d[use_d]]
             instance[use_d] = dyn.mesh.instance[prim_d[use_d]]
-        normals = np.where(use_d[:, None], n_d, n_s)
-        cos_inc = np.abs(np.einsum("ij,ij->i", normals, directions))
+        if not normals:
+            return Hits(t_hit, semantic, instance, np.zeros(len(rays), np.float32))
+        normals_ = np.where(use_d[:, None], n_d, n_s)
+        cos_inc = np.abs(np.einsum("ij,ij->i", normals_, directions))
         return Hits(t_hit, semantic, instance, cos_inc)
 
 

@@ -217,3 +217,154 @@ def _meeting_routes_at(g: nx.Graph, hub, n_agents, rng, drive_side, length, spee
             return None
         routes.append(GraphRoute.from_nodes(g, found, drive_side, speed, t_start, corner_accel))
     return routes
+
+
+# -- the showcase (the default demo): starts apart, a shared street, a loop, an opposite-direction meeting ----
+@dataclass(frozen=True)
+class ShowcasePlan:
+    """What ``showcase_routes`` built, for the ground truth and the docs: node paths and where agents meet."""
+
+    ring: tuple  # agent 0's block ring (closed: first node repeated at the end)
+    shared: tuple  # nodes agent 1 drives behind agent 0, same direction
+    opposite: tuple  # nodes agent 2 drives against agent 0's direction (its only contact with the others)
+
+
+def _path_length(g: nx.Graph, path: list) -> float:
+    return float(sum(g.edges[a, b]["length"] for a, b in zip(path[:-1], path[1:])))
+
+
+def _turn_deg(g: nx.Graph, a, b, c) -> float:
+    u = np.asarray(g.nodes[b]["xy"]) - g.nodes[a]["xy"]
+    v = np.asarray(g.nodes[c]["xy"]) - g.nodes[b]["xy"]
+    return float(np.degrees(abs(np.angle(complex(*v) / complex(*u)))))
+
+
+def _extend(g: nx.Graph, path: list, forbidden: set, min_length: float, rng: np.random.Generator,
+            max_turn_deg: float = 100.0, tries: int = 200) -> list | None:
+    """``path`` continued from its last node by a random walk on nodes not in ``forbidden`` (nor already on
+    the path), never turning more than ``max_turn_deg`` at a node, until it is ``min_length`` long."""
+    for _ in range(tries):
+        p, length = list(path), _path_length(g, path)
+        while length < min_length:
+            options = [n for n in g.neighbors(p[-1]) if n not in forbidden and n not in p
+                       and (len(p) < 2 or _turn_deg(g, p[-2], p[-1], n) <= max_turn_deg)]
+            if not options:
+                break
+            n = options[int(rng.integers(len(options)))]
+            length += g.edges[p[-1], n]["length"]
+            p.append(n)
+        if length >= min_length:
+            return p
+    return None
+
+
+def _block_rings(g: nx.Graph, min_len: float, max_len: float) -> list[list]:
+    rings = []
+    for cycle in nx.minimum_cycle_basis(g, weight="length"):
+        sub = g.subgraph(cycle)
+        if len(cycle) < 4 or any(sub.degree(n) != 2 for n in cycle):
+            continue
+        order = [cycle[0]]
+        while len(order) < len(cycle):
+            order.append(next(n for n in sub.neighbors(order[-1]) if n not in order[-2:]))
+        if min_len <= _path_length(g, order + order[:1]) <= max_len:
+            rings.append(order)
+    return rings
+
+
+def showcase_routes(graph: nx.Graph, n_agents: int, rng: np.random.Generator, drive_side: str, duration_s: float,
+                    speed: float = 8.0, corner_accel: float = 3.0, ring_m: tuple[float, float] = (300.0, 560.0),
+                    min_start_gap_m: float = 40.0, min_distance_m: float = 400.0, tries: int = 400) -> tuple[list[GraphRoute], ShowcasePlan]:
+    """The default demo's three routes on a street grid, each at least ``duration_s`` long:
+
+    - agent 0 drives once round a block ring and on along its first streets again: it comes back to where it
+      started after a whole ring of odometry (an intra-agent loop), then leaves the ring;
+    - agent 1 starts elsewhere on a side street, turns onto agent 0's ring behind it early on and follows it
+      for two streets in the same direction (the maps can join early), then leaves on streets of its own;
+    - agent 2 starts elsewhere again, on streets nobody else drives, and meets the others only once: along
+      two streets of agent 0's ring driven the opposite way, after agent 0 has passed there; then it leaves
+      on streets of its own again. No street or junction of agent 2's is on the others' routes otherwise.
+    Each drives at least ``min_distance_m`` in ``duration_s``. Headings at the start are whatever the streets
+    give (different for the three). Agents are not told
+    about each other; the start times follow from the meeting order (agent 1 reaches the ring some seconds
+    behind agent 0). Raises ValueError when the graph admits no such plan."""
+    g = graph.subgraph(max(nx.connected_components(graph), key=len)).copy()
+    need = speed * duration_s + 40.0  # at full speed the whole time: long enough whatever the corners cost
+    rings = _block_rings(g, *ring_m)
+    if not rings:
+        raise ValueError("no block ring of the wanted size")
+    for _ in range(tries):
+        ring = rings[int(rng.integers(len(rings)))]
+        k = len(ring)
+        r0 = int(rng.integers(k))
+        ring = ring[r0:] + ring[:r0]
+        if rng.random() < 0.5:
+            ring = [ring[0]] + ring[1:][::-1]
+        # agent 0: the ring, then again along its first two streets, then away
+        base = ring + ring[:1] + ring[1:3]
+        a_path = _extend(g, base, set(ring), need, rng) if _path_length(g, base) < need else base
+        if a_path is None or len(a_path) - len(base) < 1:
+            continue
+        used_a = set(a_path)
+        # agent 1: a side street into ring[1], behind agent 0 along ring[1] -> ring[3], then away
+        approach = _extend(g, [ring[1]], used_a, 50.0, rng, tries=20)
+        if approach is None or _path_length(g, approach) > 130.0:
+            continue
+        b_base = approach[::-1] + ring[2:4]
+        b_path = _extend(g, b_base, used_a - {ring[3]}, need, rng)
+        if b_path is None:
+            continue
+        used_ab = used_a | set(b_path)
+        paths = [a_path, b_path]
+        starts = np.array([g.nodes[p[0]]["xy"] for p in paths])
+        if np.linalg.norm(starts[0] - starts[1]) < min_start_gap_m:
+            continue
+        routes = [GraphRoute.from_nodes(g, p, drive_side, speed, 0.0, corner_accel) for p in paths]
+        # agent 1 reaches ring[1] 4 s after agent 0
+        t_a1 = routes[0].time_at(_arc_lengths(g, a_path)[1])
+        t_b1 = routes[1].time_at(_arc_lengths(g, b_path)[len(approach) - 1])
+        t0 = [0.0, t_a1 + 4.0 - t_b1]
+        stretch = None
+        if n_agents > 2:
+            # agent 2: two streets of agent 0's way out of the ring or of agent 1's own streets, driven the other
+            # way after their owner has passed there; its other streets and junctions touch nobody's route
+            windows = []
+            for owner, path, first in ((0, a_path, len(base)), (1, b_path, len(b_base))):
+                arc = _arc_lengths(g, path)
+                driven = float(np.interp(duration_s, routes[owner]._timing[1], routes[owner]._timing[0]))
+                for n in (3, 2):  # two streets, or one
+                    windows += [(owner, path[j:j + n], arc[j + n - 1]) for j in range(first, len(path) - n + 1)
+                                if arc[j + n - 1] <= driven - 10.0 and arc[j + n - 1] - arc[j] >= 60.0]
+            found = None
+            for w in sorted(rng.permutation(len(windows)), key=lambda w: -len(windows[w][1])):  # longest first
+                owner, window, arc_end = windows[int(w)]
+                stretch_c = window[::-1]
+                c_in = _extend(g, [stretch_c[0]], used_ab, 120.0, rng, tries=20)
+                if c_in is None or _path_length(g, c_in) > 320.0:
+                    continue
+                c_base = c_in[::-1] + stretch_c[1:]
+                c_path = _extend(g, c_base, used_ab - {stretch_c[-1]}, need, rng, tries=50)
+                if c_path is None or (set(c_path) - set(stretch_c)) & used_ab:
+                    continue
+                start_c = np.asarray(g.nodes[c_path[0]]["xy"])
+                if min(np.linalg.norm(starts - start_c, axis=1)) < min_start_gap_m:
+                    continue
+                found = (owner, c_path, len(c_in), arc_end, stretch_c)
+                break
+            if found is None:
+                continue
+            owner, c_path, n_in, arc_end, stretch = found
+            route_c = GraphRoute.from_nodes(g, c_path, drive_side, speed, 0.0, corner_accel)
+            t_owner_left = routes[owner].time_at(arc_end) + t0[owner]
+            t_c_in = route_c.time_at(_arc_lengths(g, c_path)[n_in - 1])
+            t0.append(max(t_owner_left + 10.0 - t_c_in, 6.0))
+            routes.append(route_c)
+        routes = routes[:n_agents]
+        t0 = t0[:n_agents]
+        shift = -min(t0)
+        routes = [GraphRoute(r.nodes, r.lane, r.speed, t + shift, r.max_lateral_accel) for r, t in zip(routes, t0)]
+        if any(r.duration < duration_s or float(np.interp(duration_s, *r._timing[::-1])) < min_distance_m
+               for r in routes):
+            continue
+        return routes, ShowcasePlan(tuple(ring + ring[:1]), tuple(ring[1:4]), tuple(stretch or ()))
+    raise ValueError("the road graph admits no showcase plan (block ring, shared street, opposite meeting)")

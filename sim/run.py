@@ -13,7 +13,7 @@ from sim.detector import DetectorParams, SimDetector, instance_views
 from sim.geometry import box_corners
 from sim.lidar import Lidar, LidarModel
 from sim.raycast import WorldCaster
-from sim.routes import GraphRoute, TrajectoryRoute, meeting_routes, overlapping_routes
+from sim.routes import GraphRoute, ShowcasePlan, TrajectoryRoute, meeting_routes, overlapping_routes, showcase_routes
 from sim.world import World
 
 
@@ -34,6 +34,8 @@ class SimConfig:
     stagger_s: float = 3.0  # agent i starts i * stagger_s seconds after agent 0
     trajectories: tuple[str, ...] = ()  # TUM files; agent i follows file i when given
     nthreads: int = 0  # open3d ray-casting threads, 0 = all cores
+    routes: str = "auto"  # planned routes: auto (procedural: hub, OSM: meeting) | hub | meeting | showcase
+    mask_stride: int = 4  # camera masks: coarse ray grid + exact rays at edges and objects (1 = a ray per pixel)
 
 
 def T_vehicle_lidar(height: float) -> np.ndarray:
@@ -48,23 +50,41 @@ class Simulation:
         self.config = config
         rng = np.random.default_rng([config.seed, 7])
         n_planned = max(config.agents - len(config.trajectories), 0)
+        self.plan: ShowcasePlan | None = None
         planned = self._plan(world, n_planned, rng, config) if n_planned else []
+        if isinstance(planned, tuple):
+            planned, self.plan = planned
         given = [TrajectoryRoute(read_tum(p), t_start=i * config.stagger_s) for i, p in enumerate(config.trajectories)]
         self.routes: list[GraphRoute | TrajectoryRoute] = (given + planned)[: max(config.agents, len(given))]
         self.caster = WorldCaster(world, nthreads=config.nthreads)
         self.lidar = Lidar(self.caster, config.lidar)
         self.cameras = surround_rig(config.camera_width, config.camera_height, config.camera_hfov_deg,
                                     n_cameras=config.cameras) if config.cameras else ()
-        self.renderers = [MaskRenderer(self.caster, c) for c in self.cameras]
+        self.renderers = [MaskRenderer(self.caster, c, stride=config.mask_stride) for c in self.cameras]
         self.T_vehicle_lidar = T_vehicle_lidar(config.lidar_height)
         self._static_boxes = {o.id: (o.kind, box_corners(o.center, o.size, o.yaw)) for o in world.objects}
 
     @staticmethod
-    def _plan(world: World, n: int, rng: np.random.Generator, config: SimConfig) -> list[GraphRoute]:
-        """Procedural cities: routes through one hub from the start (the tuned demo). Real (OSM) maps: later
-        agents start elsewhere and meet agent 0's route after a while, near the mapped objects, as separate
-        sessions of one city do (a hub route there shares too little street to join the maps)."""
-        if not world.layout.name.startswith("osm:"):
+    def _plan(world: World, n: int, rng: np.random.Generator, config: SimConfig):
+        """``routes``: "showcase" (the default demo, sim.routes.showcase_routes: starts apart, a shared
+        street early, a block loop, an opposite-direction meeting; returns (routes, plan)); "hub": routes
+        through one hub from the start; "meeting": later agents start elsewhere and meet agent 0's route after
+        a while, near the mapped objects, as separate sessions of one city do. "auto": hub on procedural
+        cities, meeting on real (OSM) maps (a hub route there shares too little street to join the maps)."""
+        kind = config.routes if config.routes != "auto" else ("meeting" if world.layout.name.startswith("osm:") else "hub")
+        if kind not in ("hub", "meeting", "showcase"):
+            raise ValueError(f"routes={config.routes!r}: expected auto, hub, meeting or showcase")
+        if kind == "showcase":
+            try:
+                return showcase_routes(world.graph, n, rng, world.layout.drive_side,
+                                       config.frames / config.lidar.rate_hz, speed=config.speed,
+                                       corner_accel=config.corner_accel)
+            except ValueError as exc:  # a small city or a short run: the hub routes, as routes=hub plans them
+                import logging
+
+                logging.getLogger(__name__).warning("routes=showcase: %s; planning hub routes instead", exc)
+                kind, rng = "hub", np.random.default_rng([config.seed, 7])
+        if kind == "hub":
             return overlapping_routes(world.graph, n, rng, world.layout.drive_side, speed=config.speed,
                                       stagger_s=config.stagger_s, corner_accel=config.corner_accel)
         hotspots = np.array([o.center[:2] for o in world.objects if o.kind in ("tree", "traffic_sign", "traffic_light")])
@@ -118,9 +138,10 @@ class Simulation:
         sweep = self.lidar.sweep(T_world_lidar, t, np.random.default_rng([self.config.seed, i, k]))
         cams, dets = [], {}
         boxes = self.boxes_at(t) if self.renderers else {}
+        corners = self.caster.object_corners(t) if self.renderers else None  # objects but buildings: exact pixels
         for cam, renderer in zip(self.cameras, self.renderers):
             T_world_camera = T_world_vehicle @ cam.T_vehicle_camera
-            masks = renderer.render(T_world_camera, t)
+            masks = renderer.render(T_world_camera, t, corners)
             cams.append(CameraFrame(cam.camera_id, cam.intrinsics, T_lidar_vehicle @ cam.T_vehicle_camera,
                                     None, masks.instance, masks.semantic))
             views = instance_views(masks.instance, boxes, np.linalg.inv(T_world_camera), cam.intrinsics.K)

@@ -102,16 +102,16 @@ def demo_cmd(
     agents: int = typer.Option(3, help="number of agent processes"),
     world: str = typer.Option("procedural", help="procedural | osm:FILE (an OpenStreetMap extract)"),
     trajectory: Optional[list[str]] = typer.Option(None, help="TUM file agent i follows (repeatable); also its ground truth"),
-    seed: int = typer.Option(14, help="world and route seed"),
-    frames: int = typer.Option(250, help="LiDAR frames per agent (10 Hz)"),
+    seed: Optional[int] = typer.Option(None, help="world and route seed (default: the demo's, 14)"),
+    frames: Optional[int] = typer.Option(None, help="LiDAR frames per agent (10 Hz; default: the demo's, 600)"),
     out: str = typer.Option("demo-out", help="output folder (urbansg.duckdb, report.json, trajectories, pictures)"),
     db: Optional[str] = typer.Option(None, help="store URL (default: duckdb in the output folder; PostgreSQL works too)"),
 ) -> None:
     """The whole system on a simulated run: server, agents over real gRPC, SLAM, scene graph, evaluation."""
     from urbansg.demo import DemoConfig, run_demo
 
-    run_demo(DemoConfig(agents=agents, world=world, trajectories=tuple(trajectory or ()), seed=seed, frames=frames,
-                        out=out, db=db))
+    given = {k: v for k, v in (("seed", seed), ("frames", frames)) if v is not None}
+    run_demo(DemoConfig(agents=agents, world=world, trajectories=tuple(trajectory or ()), out=out, db=db, **given))
 
 
 def _register_optional_commands() -> None:

@@ -34,14 +34,18 @@ class DemoConfig:
     seed: int = 14
     out: str = "demo-out"
     db: str | None = None  # default: duckdb in the output folder
-    # Tuned for a 2-core machine: 3 x 250 frames at up to 8 m/s (the vehicles slow down for corners: ~175 m each;
-    # in the 3x3-block city of seed 14 the agents drive the same streets 3 s apart and turn at two junctions),
-    # four 256x144 cameras. Odometry drift on these and other routes: python -m bench.odometry.
+    # The showcase (sim.routes.showcase_routes) in the 5x5-block city of seed 14, tuned for a 2-core machine:
+    # 3 x 600 frames (60 s each) at up to 8 m/s (the vehicles slow down for corners: 405-460 m each), four
+    # 256x144 cameras. The agents start 120-270 m apart with different headings; agent 0 drives round a block
+    # and on along its first streets again (its own loop, after ~360 m of odometry); agent 1 turns onto that
+    # block behind agent 0 early on and follows it for two streets, then leaves; agent 2 starts far off, and
+    # meets agent 1 only on one street, driving the opposite way. Odometry drift: python -m bench.odometry.
     # On an OSM world (--world osm:FILE) the simulator plans meeting routes instead (sim.routes.meeting_routes):
     # agents 1 and 2 start later and 50-110 m away on side streets and join agent 0's route after a while.
-    frames: int = 250
+    frames: int = 600
     speed: float = 8.0
-    blocks: int = 3
+    blocks: int = 5
+    routes: str = "showcase"  # procedural only: showcase | hub (sim.routes)
     camera_width: int = 256
     camera_height: int = 144
     launch_stagger_s: float = 4.0  # wall-clock delay between agent launches (the simulated clock staggers too)
@@ -50,7 +54,7 @@ class DemoConfig:
 
     def spec(self) -> str:
         if self.world == "procedural":
-            base = f"sim:procedural?blocks={self.blocks}&"
+            base = f"sim:procedural?blocks={self.blocks}&routes={self.routes}&"
         elif self.world.startswith("osm:"):
             base = f"sim:osm:{self.world[4:]}?"
         else:
@@ -287,6 +291,7 @@ def _evaluate(db_url: str, sim, agent_ids, time_offset: float, out: Path, config
                                              "slam_wait_s": settled.get("slam_wait_s", float("nan"))})
         traj_dir = out / "trajectories"
         export_trajectories(store, traj_dir)
+        loop_pairs = _loop_pairs(store)
     T_of_map = align_per_map({k: T for k, T in inputs.T_world_keyframe.items() if k in gt.T_world_keyframe},
                              gt.T_world_keyframe, inputs.map_of)
     for agent in agent_ids:  # ground truth of the keyframes, in the estimate's frame (the agent's map alignment)
@@ -298,9 +303,50 @@ def _evaluate(db_url: str, sim, agent_ids, time_offset: float, out: Path, config
     doc = report.to_dict()
     doc["run"] = {"dataset": spec, "seed": config.seed, "agents": len(agent_ids), "frames_per_agent": config.frames,
                   "time_offset_s": time_offset, "store": db_url, **settled, "builder_steps_after_stop": builder_steps}
+    doc["scenario"] = _scenario(sim, config)
+    doc["loop_pairs"] = loop_pairs
     doc["files"] = _pictures(db_url, out)
     (out / "report.json").write_text(json.dumps(doc, indent=1))
     return doc
+
+
+def _loop_pairs(store) -> dict:
+    """Loop closures per agent pair (and kind), and the edges that joined two maps."""
+    from graph_store import slam_tables
+
+    pairs: dict = {}
+    for e in slam_tables.loop_edges(store):
+        a, b = sorted((e.target_agent, e.source_agent))
+        p = pairs.setdefault(f"{a}-{b}", {"scancontext": 0, "proximity": 0, "joined_by": []})
+        p[e.kind] = p.get(e.kind, 0) + 1
+        if e.joined:
+            p["joined_by"].append(f"{e.kind} {e.target_agent}/{e.target_seq} <- {e.source_agent}/{e.source_seq}")
+    return pairs
+
+
+def _scenario(sim, config: DemoConfig) -> dict:
+    """Where each agent starts (ground truth), how far it drives, which junctions it passes, and the plan."""
+    agents = {}
+    for i in range(config.agents):
+        stamps = sim.stamps(i)
+        poses = np.array([sim.gt_T_world_lidar(i, float(t)) for t in stamps[::5]])
+        T0 = sim.gt_T_world_lidar(i, float(stamps[0]))
+        route = sim.routes[i]
+        junctions = [n for n in getattr(route, "nodes", ()) if sim.world.graph.degree(n) >= 3]
+        agents[sim.agent_id(i)] = {
+            "start_xy": [round(float(T0[0, 3]), 1), round(float(T0[1, 3]), 1)],
+            "start_yaw_deg": round(float(np.degrees(np.arctan2(T0[1, 0], T0[0, 0]))), 1),
+            "t_start_s": round(float(stamps[0]), 1),
+            "distance_m": round(float(np.linalg.norm(np.diff(poses[:, :2, 3], axis=0), axis=1).sum()), 1),
+            "route_nodes": [int(n) for n in getattr(route, "nodes", ())], "junctions_on_route": len(junctions)}
+    starts = [np.array(a["start_xy"]) for a in agents.values()]
+    plan = getattr(sim, "plan", None)
+    return {"agents": agents,
+            "start_separation_m": {f"{a}-{b}": round(float(np.linalg.norm(starts[i] - starts[j])), 1)
+                                   for i, a in enumerate(agents) for j, b in enumerate(agents) if j > i},
+            "plan": None if plan is None else {"ring_agent0": [int(n) for n in plan.ring],
+                                               "shared_same_direction_agent1": [int(n) for n in plan.shared],
+                                               "opposite_direction_agent2": [int(n) for n in plan.opposite]}}
 
 
 def _pictures(db_url: str, out: Path) -> dict:
@@ -340,5 +386,16 @@ def _print_summary(doc: dict, out: Path, db_url: str, console) -> None:
         f"{ev['split']} splits, {ev['retransform']} retransforms\n"
         f"{sum(s['keyframes'] for s in doc['agents'].values())} keyframes in {t['wall_s']:.0f} s; pictures: "
         + ", ".join(f"{k} {v}" for k, v in doc["files"].items()))
+    sc = doc.get("scenario", {})
+    if sc.get("agents"):
+        console.print("starts (ground truth): " + "; ".join(
+            f"{a} at ({v['start_xy'][0]:.0f}, {v['start_xy'][1]:.0f}) heading {v['start_yaw_deg']:.0f} deg, "
+            f"{v['distance_m']:.0f} m driven" for a, v in sc["agents"].items())
+            + " | apart: " + ", ".join(f"{k} {v:.0f} m" for k, v in sc.get("start_separation_m", {}).items()))
+    if doc.get("loop_pairs"):
+        console.print("loop closures by pair: " + "; ".join(
+            f"{k}: {v['scancontext']} scancontext + {v['proximity']} proximity"
+            + (f" (joined by {', '.join(v['joined_by'])})" if v["joined_by"] else "")
+            for k, v in sorted(doc["loop_pairs"].items())))
     console.print(f"output in {out}/ (report.json, trajectories/, gt/); query it:\n"
                   f"  urbansg query --db {db_url} \"SELECT layer, kind, count(*) FROM graph_nodes GROUP BY layer, kind\"")
