@@ -150,8 +150,8 @@ def read_inputs(store) -> ReportInputs:
     static = []
     for n in store.nodes_as_of(layer="static"):
         canonical = canonical_label(n.label)
-        if canonical is None or n.box is None:
-            continue
+        if canonical is None or n.box is None or not n.attributes.get("confirmed", True):
+            continue  # unconfirmed candidates (scenegraph.fusion: too little evidence) are not scored
         static.append(StaticNode(canonical.cls, GroundBox(tuple(n.box.center), tuple(n.box.size), _yaw(n.box.quat_wxyz)),
                                  frozenset(agents_of.get(n.node_id, ()))))
     road = store.nodes_as_of(layer="road")

@@ -215,3 +215,21 @@ def loop_edges_between(conn: sa.Connection, after: int, until: int) -> list[tupl
         "WHERE revision > :a AND revision <= :u ORDER BY edge_id"), {"a": after, "u": until}).all()
     return [(int(r.edge_id), (r.target_agent, int(r.target_seq)), (r.source_agent, int(r.source_seq)), r.kind)
             for r in rows]
+
+
+def static_points(conn: sa.Connection, obs_ids, max_points: int = 400) -> dict[int, np.ndarray]:
+    """obs_id -> (N, 3) float32 points in the keyframe frame, for the static observations that carry points;
+    more than ``max_points`` are thinned evenly (what the fusion keeps), read 1000 rows at a time."""
+    ids = sorted({int(o) for o in obs_ids})
+    out: dict[int, np.ndarray] = {}
+    for start in range(0, len(ids), 1000):
+        rows = conn.execute(sa.text(
+            "SELECT obs_id, points_xyzi FROM observations WHERE obs_id IN :ids AND points_xyzi IS NOT NULL").bindparams(
+            sa.bindparam("ids", expanding=True)), {"ids": ids[start:start + 1000]}).all()
+        for r in rows:
+            pts = np.frombuffer(bytes(r.points_xyzi), dtype="<f4").reshape(-1, 4)[:, :3]
+            if len(pts) > max_points > 0:
+                pts = pts[np.linspace(0, len(pts) - 1, max_points).round().astype(int)]
+            if len(pts):
+                out[int(r.obs_id)] = np.array(pts)
+    return out

@@ -163,3 +163,55 @@ def _median(values: list[float]) -> float:
     v = sorted(values)
     mid = len(v) // 2
     return float(v[mid]) if len(v) % 2 else float((v[mid - 1] + v[mid]) / 2)
+
+
+def box_from_world_points(points: np.ndarray, min_extent: float = 0.0, trim: float = 0.0,
+                          yaw: float | None = None) -> GroundBox:
+    """Yaw box around world points: heading ``yaw`` (default: that of the minimum-area rectangle of the x-y
+    points, exact, rotating calipers over the convex hull), extents = the points' range along each box axis and
+    z (``trim``: that share of the points ignored at each end of each axis). Points are sorted first: the same
+    box for any order."""
+    xyz = np.asarray(points, dtype=np.float64)[:, :3]
+    xyz = xyz[np.lexsort((xyz[:, 2], xyz[:, 1], xyz[:, 0]))]
+    if yaw is None:
+        yaw = _min_area_yaw(xyz[:, :2])
+    c, s = math.cos(yaw), math.sin(yaw)
+    u = xyz[:, 0] * c + xyz[:, 1] * s
+    v = -xyz[:, 0] * s + xyz[:, 1] * c
+    lo, hi = (trim, 1.0 - trim) if trim > 0 else (0.0, 1.0)
+    (u0, u1), (v0, v1), (z0, z1) = (np.quantile(a, [lo, hi]) for a in (u, v, xyz[:, 2]))
+    cu, cv = (u0 + u1) / 2, (v0 + v1) / 2
+    center = (float(cu * c - cv * s), float(cu * s + cv * c), float((z0 + z1) / 2))
+    size = tuple(float(max(d, min_extent)) for d in (u1 - u0, v1 - v0, z1 - z0))
+    return GroundBox(center, size, float(yaw))
+
+
+def _min_area_yaw(xy: np.ndarray) -> float:
+    """Heading in [0, pi/2) of the minimum-area enclosing rectangle (one side lies on a hull edge)."""
+    if len(xy) < 3:
+        return 0.0
+    try:
+        from scipy.spatial import ConvexHull
+
+        hull = xy[ConvexHull(xy).vertices]
+    except Exception:  # collinear or repeated points: no 2-D hull
+        return 0.0
+    edges = np.roll(hull, -1, axis=0) - hull
+    angles = np.unique(np.round(np.mod(np.arctan2(edges[:, 1], edges[:, 0]), math.pi / 2), 12))
+    best, best_area = 0.0, math.inf
+    for a in angles:
+        c, s = math.cos(a), math.sin(a)
+        u, v = hull[:, 0] * c + hull[:, 1] * s, -hull[:, 0] * s + hull[:, 1] * c
+        area = (u.max() - u.min()) * (v.max() - v.min())
+        if area < best_area - 1e-12:
+            best, best_area = float(a), area
+    return best
+
+
+def rectangle_heading(boxes: list[GroundBox]) -> float:
+    """Mean heading of rectangles modulo 90 degrees (quadrupled-angle circular mean, in [-pi/4, pi/4)): a box
+    turned by 90 degrees is the same box with length and width swapped, which a box fitted to points does not care
+    about. Sorted first: the same float sums for any order."""
+    angles = sorted((4 * g.yaw) % (2 * math.pi) for g in boxes)
+    c, s = math.fsum(math.cos(a) for a in angles), math.fsum(math.sin(a) for a in angles)
+    return 0.25 * math.atan2(s, c) if math.hypot(c, s) > 1e-9 else 0.0

@@ -152,7 +152,10 @@ class SceneGraphBuilder:
             last = rows[-1].obs_id
             rev = LazyRevision(conn, GraphRevisionWriter, "observation", f"{rows[0].obs_id}-{last}",
                                state.progress.pose_revision)
-            static = [s for s in (static_observation(o, self.config.builder) for o in rows) if s is not None]
+            points = (inputs.static_points(conn, [o.obs_id for o in rows if o.kind == "static"],
+                                          self.config.fusion.max_points_per_observation)
+                      if self.config.fusion.box_from_points else {})
+            static = [s for s in (static_observation(o, self.config.builder, points) for o in rows) if s is not None]
             ready = [s for s in static if s.keyframe in state.applied]
             for s in static:
                 if s.keyframe not in state.applied:

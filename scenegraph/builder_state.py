@@ -42,7 +42,8 @@ class BuilderState:
     tracks: dict[SegmentKey, Track] = field(default_factory=dict)
     roads: RoadGraph | None = None
     intersection_node: dict[int, int] = field(default_factory=dict)  # algorithm id -> node id
-    road_node: dict[tuple, int] = field(default_factory=dict)  # (end, end) -> node id
+    road_node: dict[int, int] = field(default_factory=dict)  # road id -> node id
+    road_edges: dict[int, dict[str, tuple[int, int]]] = field(default_factory=dict)  # road node -> kind -> (edge, to)
     road_fields: dict[int, tuple] = field(default_factory=dict)  # road-layer node -> stored fields
     links: dict[int, tuple[int, int]] = field(default_factory=dict)  # node -> ('on' edge id, target node)
     map_layer: MapLayerState = field(default_factory=MapLayerState)
@@ -65,12 +66,13 @@ def replay_applied(history: dict, params: BuilderParams) -> dict[tuple, np.ndarr
     return applied
 
 
-def static_observation(o: ObservationRow, params: BuilderParams) -> StaticObservation | None:
+def static_observation(o: ObservationRow, params: BuilderParams, points: dict | None = None) -> StaticObservation | None:
+    """``points``: obs_id -> (N, 3) keyframe-frame points (``scene_inputs.static_points``), for point boxes."""
     label = canonical_label(o.label)
     if o.kind != "static" or label is None or label.layer != STATIC:
         return None
     box = o.box or Box3(tuple(o.position), (params.default_box_m,) * 3)
-    return StaticObservation(o.obs_id, label.cls, box, o.keyframe, o.score)
+    return StaticObservation(o.obs_id, label.cls, box, o.keyframe, o.score, (points or {}).get(o.obs_id))
 
 
 def dynamic_observation(o: ObservationRow, T: np.ndarray) -> DynamicObservation | None:
@@ -105,6 +107,8 @@ def restore(store, config: SceneGraphConfig) -> BuilderState:
         progress = inputs.read_progress(conn) or BuilderProgress(0, 0, 0)
         applied = replay_applied(inputs.keyframe_pose_history(conn, progress.pose_revision), params)
         static = inputs.observations_after(conn, 0, until_obs_id=progress.last_obs_id, kind="static")
+        static_points = (inputs.static_points(conn, [o.obs_id for o in static], config.fusion.max_points_per_observation)
+                         if config.fusion.box_from_points else {})
         dynamic = inputs.observations_after(conn, 0, until_obs_id=progress.last_obs_id, kind="dynamic")
         members = inputs.current_members(conn, "static")
         track_members = inputs.current_members(conn, "dynamic")
@@ -113,10 +117,12 @@ def restore(store, config: SceneGraphConfig) -> BuilderState:
         map_edges = inputs.current_edges(conn, ("odometry", "loop"))
         loops = loop_links(inputs.loop_edges_between(conn, 0, progress.pose_revision))
         every_intersection_id = inputs.max_attribute(conn, "road", "intersection", "intersection_id")
+        every_road_id = inputs.max_attribute(conn, "road", "road", "road_id")
+        road_edges = inputs.current_edges(conn, ("road_from", "road_to"))
     state = BuilderState(progress, FusionState(config.fusion), applied=applied)
-    _restore_static(state, static, members, params)
+    _restore_static(state, static, members, params, static_points)
     _restore_tracks(state, dynamic, [n for n in nodes if n.layer == "dynamic"], track_members)
-    _restore_roads(state, [n for n in nodes if n.layer == "road"], every_intersection_id)
+    _restore_roads(state, [n for n in nodes if n.layer == "road"], road_edges, every_intersection_id, every_road_id)
     state.links = {src: (eid, dst) for eid, src, dst, _ in edges}
     _restore_map(state.map_layer, [n for n in nodes if n.layer == "map"], map_edges, loops)
     return state
@@ -158,9 +164,9 @@ def _group_seqs(node_of: dict) -> dict[str, list[int]]:
 
 
 def _restore_static(state: BuilderState, rows: list[ObservationRow], members: dict[int, frozenset],
-                    params: BuilderParams) -> None:
+                    params: BuilderParams, points: dict | None = None) -> None:
     state.fusion.set_poses(state.applied)
-    obs = [s for s in (static_observation(o, params) for o in rows) if s is not None]
+    obs = [s for s in (static_observation(o, params, points) for o in rows) if s is not None]
     placed = [s for s in obs if s.keyframe in state.applied]
     for s in obs:
         if s.keyframe not in state.applied:
@@ -186,9 +192,11 @@ def _restore_tracks(state: BuilderState, rows: list[ObservationRow], nodes, memb
         state.track_nodes[key] = (n.node_id, (n.label, tuple(n.position), a, members.get(n.node_id, frozenset())))
 
 
-def _restore_roads(state: BuilderState, nodes, max_intersection_id: int | None) -> None:
+def _restore_roads(state: BuilderState, nodes, edges, max_intersection_id: int | None,
+                   max_road_id: int | None) -> None:
     intersections, roads = {}, {}
-    for n in nodes:
+    next_road_id = (max_road_id or 0) + 1
+    for n in sorted(nodes, key=lambda n: n.node_id):
         a = n.attributes
         state.road_fields[n.node_id] = (tuple(n.position), a)
         if n.kind == "intersection":
@@ -196,11 +204,16 @@ def _restore_roads(state: BuilderState, nodes, max_intersection_id: int | None) 
             state.intersection_node[iid] = n.node_id
             intersections[iid] = Intersection(iid, tuple(n.position), int(a["n_turn_points"]), tuple(a["agents"]))
         else:
-            ends = (int(a["ends"][0]), int(a["ends"][1]))
-            state.road_node[ends] = n.node_id
-            roads[ends] = Road(ends, float(a["length_m"]), np.array(a["polyline"], dtype=float),
-                               int(a["traversals"]), tuple(a["agents"]))
-    if intersections or max_intersection_id is not None:
+            road_id = a.get("road_id")
+            if road_id is None:  # written before roads had ids (schema < 0007): the next sync stores one
+                road_id, next_road_id = next_road_id, next_road_id + 1
+            ends = tuple(None if e is None else int(e) for e in a["ends"])
+            state.road_node[int(road_id)] = n.node_id
+            roads[int(road_id)] = Road(int(road_id), ends, float(a["length_m"]), np.array(a["polyline"], dtype=float),
+                                       int(a["traversals"]), tuple(a["agents"]))
+    for eid, src, dst, kind in edges:
+        state.road_edges.setdefault(src, {})[kind] = (eid, dst)
+    if intersections or roads or max_intersection_id is not None or max_road_id is not None:
         empty = IntersectionDiff((), {}, (), {}, ())
         state.roads = RoadGraph(intersections, roads, np.zeros((0, 3)), (), empty, (), (),
-                                {"next_id": (max_intersection_id or 0) + 1})
+                                {"next_id": (max_intersection_id or 0) + 1, "next_road_id": next_road_id})

@@ -3,7 +3,8 @@
 Every function stages only what changed and returns the node ids it touched, so the writes of a
 revision scale with the change. Static objects: FusionDiff events map one to one to the verbs.
 Tracks: one node per (agent, instance, camera, segment). Roads: intersection nodes keep their node
-through ``build_road_graph``'s stable ids (a move is a 'retransform'); road nodes are keyed by their ends.
+through ``build_road_graph``'s stable ids (a move is a 'retransform'); road nodes by the stable road id, with a
+'road_from' edge to ends[0] and a 'road_to' edge to ends[1] where those are intersections (a dead end has one).
 Map: one node per keyframe with an applied pose; a new applied pose is a 'retransform'.
 """
 from __future__ import annotations
@@ -58,7 +59,9 @@ class LazyRevision:
 
 def _static_fields(obj: FusedObject) -> dict:
     return {"label": obj.label, "position": obj.position, "box": obj.box3,
-            "attributes": {"n_observations": len(obj.members), "n_keyframes": obj.n_keyframes}}
+            "attributes": {"n_observations": len(obj.members), "n_keyframes": obj.n_keyframes,
+                           "confirmed": bool(obj.confirmed), "existence": float(obj.existence),
+                           "class_votes": {c: float(w) for c, w in obj.votes}}}
 
 
 def write_fusion_diff(rev: LazyRevision, diff: FusionDiff, state: BuilderState) -> set[int]:
@@ -140,18 +143,36 @@ def _intersection_fields(i) -> tuple:
 def _road_fields(r) -> tuple:
     line = np.asarray(r.polyline, dtype=float)
     return (tuple(float(v) for v in line[len(line) // 2]),
-            {"ends": list(r.ends), "length_m": float(r.length_m), "traversals": int(r.traversals),
-             "agents": list(r.agents), "polyline": line.tolist()})
+            {"road_id": int(r.road_id), "kind": r.kind, "ends": [None if e is None else int(e) for e in r.ends],
+             "length_m": float(r.length_m), "traversals": int(r.traversals), "agents": list(r.agents),
+             "polyline": line.tolist()})
+
+
+_GEOMETRY = ("polyline", "length_m")
+
+
+def _sync_road_edges(rev: LazyRevision, node_id: int, ends: tuple, state: BuilderState) -> None:
+    """'road_from' to ends[0], 'road_to' to ends[1]: replace the edges whose intersection changed."""
+    edges = state.road_edges.setdefault(node_id, {})
+    for kind, end in zip(("road_from", "road_to"), ends):
+        target = None if end is None else state.intersection_node[end]
+        if kind in edges and edges[kind][1] == target:
+            continue
+        if kind in edges:  # a no-op when the old intersection ended in this revision (its edges end with it)
+            rev.w.remove_edge(edges.pop(kind)[0])
+        if target is not None:
+            edges[kind] = (rev.w.add_edge(node_id, target, kind), target)
 
 
 def sync_roads(rev: LazyRevision, graph: RoadGraph, state: BuilderState) -> bool:
     """Stage the road layer of ``graph``; returns whether anything changed."""
     changed, inode = False, state.intersection_node
     rev.prefetch([*inode.values(), *state.road_node.values()])
-    for ends in graph.roads_removed:  # before the intersections: a road may end with its intersection
-        node_id = state.road_node.pop(ends)
+    for road_id in graph.roads_removed:  # before the intersections: a road may end with its intersection
+        node_id = state.road_node.pop(road_id)
         rev.w.delete_node(node_id)
         state.road_fields.pop(node_id)
+        state.road_edges.pop(node_id, None)
         changed = True
     for iid in graph.diff.deleted:
         node_id = inode.pop(iid)
@@ -173,18 +194,23 @@ def sync_roads(rev: LazyRevision, graph: RoadGraph, state: BuilderState) -> bool
             rev.w.update_node(inode[iid], position=position, attributes=attributes)
         state.road_fields[inode[iid]] = (position, attributes)
         changed = True
-    for ends, r in graph.roads.items():
+    for road_id, r in graph.roads.items():
         position, attributes = _road_fields(r)
-        if ends not in state.road_node:
+        node_id = state.road_node.get(road_id)
+        if node_id is None:
             node_id = rev.w.create_node("road", "road", position=position, label="road", attributes=attributes)
-            rev.w.add_edge(node_id, inode[ends[0]], "road_from")
-            rev.w.add_edge(node_id, inode[ends[1]], "road_to")
-            state.road_node[ends] = node_id
-        elif state.road_fields[state.road_node[ends]] == (position, attributes):
+            state.road_node[road_id] = node_id
+        elif state.road_fields[node_id] == (position, attributes):
             continue
         else:
-            rev.w.update_node(state.road_node[ends], position=position, attributes=attributes)
-        state.road_fields[state.road_node[ends]] = (position, attributes)
+            old = state.road_fields[node_id][1]
+            # the same street, moved by a pose revision or driven further: a retransform, like an intersection's
+            same = {k: v for k, v in old.items() if k not in _GEOMETRY} == \
+                {k: v for k, v in attributes.items() if k not in _GEOMETRY}
+            rev.w.update_node(node_id, event_kind="retransform" if same else "update", position=position,
+                              attributes=attributes)
+        _sync_road_edges(rev, node_id, r.ends, state)
+        state.road_fields[node_id] = (position, attributes)
         changed = True
     state.roads = graph
     return changed

@@ -19,6 +19,11 @@ class RoadParams:
     match_radius_m: float = 25.0  # an intersection keeps its id when the new centroid is within this distance
     moved_tolerance_m: float = 0.01  # smaller centroid changes are not reported as moves
     road_polyline_step_m: float = 5.0  # spacing of the stored road polylines
+    free_end_min_m: float = 4.0  # a drive must go this far beyond an intersection's visit radius: a dead-end road
+    min_free_road_m: float = 50.0  # a drive that visits no intersection is a road when at least this long
+    arm_tolerance_deg: float = 30.0  # dead-end pieces leaving one intersection within this angle are one street
+    road_merge_m: float = 8.0  # a piece whose vertices lie within this (median) of a road is part of that road
+    road_match_m: float = 10.0  # a road keeps its id when it lies along an old one within this (median)
 
 
 @dataclass(frozen=True)
@@ -29,13 +34,45 @@ class FusionParams:
     min_extent_m: float = 0.05  # box sides are at least this (no zero volumes)
     geometry_tolerance_m: float = 1e-4  # smaller geometry changes are not reported as retransforms
     point_range_tolerance_m: float = 2.5  # static point outliers: |range - median range| above this is dropped
+    # -- association across partial views and confusable labels (issue 14) --
+    vote_only_classes: tuple[str, ...] = ("pole",)  # fused and voted, never a confirmed object (not a paper class)
+    confusable: tuple[tuple[str, ...], ...] = (("tree", "traffic sign", "traffic light", "pole"),)  # may associate
+    cross_class_overlap: float = 0.5  # different classes link only when this much of the smaller box is shared
+    link_distance_m: tuple[tuple[str, float], ...] = (("tree", 1.0), ("traffic sign", 0.5), ("traffic light", 0.5),
+                                                     ("pole", 0.5))  # same class: ground-plane centres this close link
+    # -- evidence before an object is believed --
+    min_keyframes: int = 3  # confirmed only when observed from at least this many keyframes ...
+    min_existence: float = 0.5  # ... and its existence score (noisy-or of each keyframe's best score) reaches this
+    max_footprint_m: tuple[tuple[str, float], ...] = (("tree", 7.0), ("traffic sign", 2.0), ("traffic light", 2.0),
+                                                      ("pole", 2.0))  # a longer fused footprint side: not this class
+    # -- boxes from all observed points --
+    box_from_points: bool = True  # object box = minimum-area box of every member's points (world frame)
+    max_points_per_observation: int = 400  # evenly thinned beyond this (memory; the box barely changes)
+    point_trim_fraction: float = 0.0  # share of the union's points trimmed at each end of each box axis
+
+    @property
+    def fused_classes(self) -> tuple[str, ...]:
+        return tuple(dict.fromkeys((*self.classes, *self.vote_only_classes)))
+
+    def group_of(self, cls: str) -> str:
+        """Association group: classes of one confusable group may link (strictly); others never."""
+        for i, group in enumerate(self.confusable):
+            if cls in group:
+                return f"group{i}"
+        return cls
+
+    def max_footprint(self, cls: str) -> float:
+        return dict(self.max_footprint_m).get(cls, float("inf"))
+
+    def link_distance(self, cls: str) -> float:
+        return dict(self.link_distance_m).get(cls, 0.0)
 
 
 @dataclass(frozen=True)
 class TrackParams:
     jump_m: float = 30.0  # a jump of at least this between consecutive observations starts a new track (paper: 30 m)
     parked_motion_m: float = 8.0  # motion extent below this = parked (paper: 8 m)
-    link_max_distance_m: float = 30.0  # tracks farther than this from every road/intersection stay unlinked
+    link_max_distance_m: float = 30.0  # tracks farther than this from every road (any kind)/intersection stay unlinked
     intersection_link_radius_m: float = 15.0  # within this of an intersection the track links to it, not a road
     link_samples: int = 20  # positions per track used to find the nearest road
 

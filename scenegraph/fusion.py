@@ -1,10 +1,16 @@
-"""Static object fusion: observations of one class whose world boxes overlap become one object.
+"""Static object fusion: observations whose world boxes overlap (or, same class, whose centres are close)
+become one object; its class is voted, its box fitted to all its points, and it is believed (``confirmed``)
+only on enough evidence.
 
-Definition (independent of observation order): the overlap graph has an edge between two observations
-of the same canonical class when overlap volume / smaller box volume >= ``overlap_threshold`` (boxes in
-the world through their keyframe's current pose; see ``scenegraph.boxes``). Objects = connected
-components of that graph; an object's box = ``fuse_boxes`` of its members (medians). Chains are
-allowed: A-B and B-C overlapping make one object even if A and C do not.
+Definition (independent of observation order): the link graph has an edge between two observations of the
+same canonical class when overlap volume / smaller box volume >= ``overlap_threshold`` or their ground-plane
+centres are within the class's ``link_distance_m``, and between two classes of one ``confusable`` group when
+the overlap is >= ``cross_class_overlap`` of the smaller box (boxes in the world through their keyframe's
+current pose; see ``scenegraph.boxes``). Objects = connected components of that graph (chains are allowed:
+A-B and B-C linked make one object even if A and C do not). Per object: class = score-weighted vote; box =
+box of all members' world points (``box_from_world_points``; without points ``fuse_boxes``, medians);
+existence = noisy-or of each keyframe's best score; confirmed = output class, >= ``min_keyframes``
+keyframes, existence >= ``min_existence``, and a footprint the class allows. Unconfirmed objects are kept.
 
 Incremental: a spatial hash grid (cells of ``grid_cell_m`` in x-y, per class) gives overlap candidates.
 When keyframes move, only their observations are re-placed, and only the components that contained
@@ -22,7 +28,8 @@ from typing import Hashable, Iterable, Mapping
 import numpy as np
 
 from graph_store.records import Box3
-from scenegraph.boxes import GroundBox, box_in_world, fuse_boxes, overlap_ratio
+from scenegraph.boxes import (GroundBox, box_from_world_points, box_in_world, fuse_boxes, overlap_ratio,
+                              rectangle_heading)
 from scenegraph.config import FusionParams
 from scenegraph.identity import FusedObject, FusionDiff, resolve_identities
 from urbansg.errors import ValidationError
@@ -36,7 +43,8 @@ class StaticObservation:
     label: str  # canonical class (scenegraph.labels)
     box: Box3  # in the keyframe frame
     keyframe: Hashable  # e.g. (agent_id, seq)
-    score: float = 1.0  # carried for the builder; association does not weigh it
+    score: float = 1.0  # detector confidence: weighs the class vote and the existence score
+    points: np.ndarray | None = field(default=None, compare=False, repr=False)  # (N, >=3) keyframe frame, optional
 
 
 @dataclass
@@ -61,6 +69,14 @@ class FusionState:
         self.params = params
         self._obs: dict[Hashable, StaticObservation] = {}
         self._world: dict[Hashable, GroundBox] = {}
+        self._world_points: dict[Hashable, np.ndarray] = {}
+        self._geometry_of: dict[frozenset, GroundBox] = {}
+        self._accepted = set(params.fused_classes)
+        self._reach = {c: params.link_distance(c) for c in self._accepted}
+        self._group = {c: params.group_of(c) for c in self._accepted}
+        self._group_reach: dict[str, float] = defaultdict(float)
+        for c in self._accepted:
+            self._group_reach[self._group[c]] = max(self._group_reach[self._group[c]], self._reach[c])
         self._by_keyframe: dict[Hashable, set] = defaultdict(set)
         self._poses: dict[Hashable, np.ndarray] = {}
         self._grid: dict[tuple, set] = defaultdict(set)
@@ -102,7 +118,7 @@ class FusionState:
             self._poses[key] = _check_pose(key, T)
         fresh, ignored = [], 0
         for i, ob in enumerate(observations):
-            if ob.label not in self.params.classes:
+            if ob.label not in self._accepted:
                 ignored += 1
                 continue
             if ob.obs_id in self._obs:
@@ -142,34 +158,53 @@ class FusionState:
             ob = self._obs.pop(o)
             self._by_keyframe[ob.keyframe].discard(o)
             del self._adj[o], self._world[o]
+            self._world_points.pop(o, None)
         return self._recompute(former | set(gone), set(gone), _Stats(), cause="removal")
 
     # -- internals -----------------------------------------------------------------------------
     def _cells_of(self, label: str, g: GroundBox) -> list[tuple]:
-        cell, r = self.params.grid_cell_m, g.xy_radius()
+        """Grid cells per association group; covering radius + half the group's link distance, so two
+        observations whose centres are within the link distance always share a cell."""
+        group = self._group[label]
+        cell, r = self.params.grid_cell_m, g.xy_radius() + self._group_reach[group] / 2
         x, y = g.center[0], g.center[1]
-        return [(label, i, j) for i in range(math.floor((x - r) / cell), math.floor((x + r) / cell) + 1)
+        return [(group, i, j) for i in range(math.floor((x - r) / cell), math.floor((x + r) / cell) + 1)
                 for j in range(math.floor((y - r) / cell), math.floor((y + r) / cell) + 1)]
+
+    def _linked(self, a: StaticObservation, g: GroundBox, b: StaticObservation, h: GroundBox,
+                stats: _Stats) -> bool:
+        """The association rule (symmetric, so components do not depend on order): same class: the boxes
+        overlap (>= overlap_threshold of the smaller) or the ground-plane centres are within the class's
+        link distance; different classes of one confusable group: >= cross_class_overlap of the smaller box."""
+        if self._group[a.label] != self._group[b.label]:
+            return False
+        d = math.hypot(h.center[0] - g.center[0], h.center[1] - g.center[1])
+        same = a.label == b.label
+        if same and d <= self._reach[a.label]:
+            return True
+        if d > g.xy_radius() + h.xy_radius():
+            return False  # footprints' circumscribed circles are apart: no overlap (exact, and cheap)
+        stats.overlap_tests += 1
+        ratio = overlap_ratio(g, h)
+        return ratio >= self.params.overlap_threshold if same else ratio >= self.params.cross_class_overlap
 
     def _place(self, obs_ids: list, stats: _Stats) -> set:
         """World boxes, grid cells and overlap edges of ``obs_ids``; returns them and their new neighbours."""
         touched = set(obs_ids)
         for o in obs_ids:
             ob = self._obs[o]
-            g = box_in_world(ob.box, self._poses[ob.keyframe], self.params.min_extent_m)
+            T = self._poses[ob.keyframe]
+            g = box_in_world(ob.box, T, self.params.min_extent_m)
             self._world[o] = g
+            if ob.points is not None and len(ob.points) and self.params.box_from_points:
+                self._world_points[o] = _thinned(ob.points, self.params.max_points_per_observation) @ T[:3, :3].T + T[:3, 3]
             cells = self._cells_of(ob.label, g)
             self._cells[o] = cells
             candidates = set().union(*(self._grid[c] for c in cells))
             for c in cells:
                 self._grid[c].add(o)
-            gx, gy, gr = g.center[0], g.center[1], g.xy_radius()
             for other in candidates:
-                h = self._world[other]
-                if math.hypot(h.center[0] - gx, h.center[1] - gy) > gr + h.xy_radius():
-                    continue  # footprints' circumscribed circles are apart: no overlap (exact, and cheap)
-                stats.overlap_tests += 1
-                if overlap_ratio(g, h) >= self.params.overlap_threshold:
+                if self._linked(ob, g, self._obs[other], self._world[other], stats):
                     self._adj[o].add(other)
                     self._adj[other].add(o)
                     touched.add(other)
@@ -211,10 +246,11 @@ class FusionState:
         seeds -= removed
         comps = self._components(seeds)
         stats.recomputed_observations = sum(len(c) for c in comps)
-        geometry = {c: fuse_boxes([self._world[o] for o in c]) for c in comps}
+        geometry = {c: self._geometry(c) for c in comps}
+        self._geometry_of = geometry  # for _evidence (the same member sets, computed once)
         old = {oid: self._objects[oid] for oid in old_ids}
         diff = resolve_identities(old, comps, geometry, self._label_of, self._keyframes_of, self._take_id,
-                                  self.params.geometry_tolerance_m)
+                                  self.params.geometry_tolerance_m, self._evidence)
         for oid in old_ids:
             del self._objects[oid]
         for o in removed:
@@ -229,8 +265,50 @@ class FusionState:
                        "components": len(comps), "objects_total": len(self._objects), **stats.extra}
         return FusionDiff(diff.events, {o.object_id: o for o in diff.changed}, diff.removed, diagnostics)
 
+    def _geometry(self, members: frozenset) -> GroundBox:
+        """Box of every member's points when they carry points (box corners stand in for members without);
+        else the robust fusion of the member boxes."""
+        order = sorted(members)
+        if not any(o in self._world_points for o in order):
+            return fuse_boxes([self._world[o] for o in order])
+        clouds = [self._world_points[o] if o in self._world_points else _corners(self._world[o]) for o in order]
+        # heading: the members' box headings (robust; one view with a stray cluster turns a minimum-area
+        # rectangle of the union, not the mean); extents: every point
+        yaw = rectangle_heading([self._world[o] for o in order])
+        return box_from_world_points(np.concatenate(clouds), self.params.min_extent_m, self.params.point_trim_fraction,
+                                     yaw)
+
+    def _votes(self, members: frozenset) -> dict[str, float]:
+        """Score-weighted class votes (sums over sorted scores: the same floats for any order)."""
+        scores: dict[str, list[float]] = defaultdict(list)
+        for o in members:
+            scores[self._obs[o].label].append(float(self._obs[o].score))
+        return {c: math.fsum(sorted(v)) for c, v in sorted(scores.items())}
+
     def _label_of(self, members: frozenset) -> str:
-        return self._obs[next(iter(members))].label  # components never mix classes
+        votes = self._votes(members)
+        return min(votes, key=lambda c: (-votes[c], c))  # most weight; ties: alphabetical
+
+    def _evidence(self, members: frozenset) -> dict:
+        """Existence score = 1 - prod over keyframes of (1 - best score in that keyframe) (independent
+        detections; repeated detections in one keyframe are not independent evidence); confirmed when the
+        voted class is an output class, seen from >= min_keyframes keyframes, existence >= min_existence, and the
+        fused footprint is not longer than the class allows (``max_footprint_m``: a wall is not a tree)."""
+        best: dict = {}
+        for o in members:
+            ob = self._obs[o]
+            best[ob.keyframe] = max(best.get(ob.keyframe, 0.0), min(max(float(ob.score), 0.0), 1.0))
+        miss = 1.0
+        for s in sorted(best.values()):
+            miss *= 1.0 - s
+        existence = 1.0 - miss
+        label = self._label_of(members)
+        box = self._geometry_of[members] if members in self._geometry_of else self._geometry(members)
+        plausible = max(box.size[:2]) <= self.params.max_footprint(label)
+        confirmed = (label in self.params.classes and len(best) >= self.params.min_keyframes
+                     and existence >= self.params.min_existence and plausible)
+        return {"confirmed": confirmed, "existence": round(existence, 6),
+                "votes": tuple((c, round(w, 6)) for c, w in self._votes(members).items())}
 
     def _keyframes_of(self, members: frozenset) -> int:
         return len({self._obs[o].keyframe for o in members})
@@ -238,6 +316,18 @@ class FusionState:
     def _take_id(self) -> int:
         self._next_id[0] += 1
         return self._next_id[0] - 1
+
+
+def _thinned(points, limit: int) -> np.ndarray:
+    xyz = np.asarray(points, dtype=np.float64)[:, :3]
+    if len(xyz) > limit > 0:
+        xyz = xyz[np.linspace(0, len(xyz) - 1, limit).round().astype(int)]
+    return xyz
+
+
+def _corners(g: GroundBox) -> np.ndarray:
+    z0, z1 = g.z_range()
+    return np.array([(x, y, z) for x, y in g.corners for z in (z0, z1)], dtype=np.float64)
 
 
 def filter_object_points(points: np.ndarray, sensor_origin=(0.0, 0.0, 0.0),

@@ -33,6 +33,9 @@ class FusedObject:
     box: GroundBox  # world frame
     members: frozenset  # observation ids
     n_keyframes: int
+    confirmed: bool = True  # enough evidence to be believed (fusion: keyframes, existence, voted class)
+    existence: float = 1.0  # noisy-or of the best detection score of each keyframe
+    votes: tuple = ()  # (class, score-weighted vote) per class among the members
 
     @property
     def position(self) -> tuple[float, float, float]:
@@ -97,7 +100,7 @@ def _greedy_match(old: dict[int, FusedObject], comps: list[frozenset]) -> tuple[
 
 def resolve_identities(old: dict[int, FusedObject], comps: list[frozenset], geometry: dict[frozenset, GroundBox],
                        label_of: Callable, keyframes_of: Callable, take_id: Callable[[], int],
-                       tol: float) -> Resolution:
+                       tol: float, evidence_of: Callable | None = None) -> Resolution:
     comps = sorted(comps, key=min)  # new ids in a deterministic order
     match_of_comp, shared = _greedy_match(old, comps)
     ids = [match_of_comp.get(ci) for ci in range(len(comps))]
@@ -128,12 +131,14 @@ def resolve_identities(old: dict[int, FusedObject], comps: list[frozenset], geom
             created.append(ids[ci])
     current, changed, events = [], [], []
     for ci, comp in enumerate(comps):
-        obj = FusedObject(ids[ci], label_of(comp), geometry[comp], comp, keyframes_of(comp))
+        obj = FusedObject(ids[ci], label_of(comp), geometry[comp], comp, keyframes_of(comp),
+                          **(evidence_of(comp) if evidence_of else {}))
         current.append(obj)
         prev = old.get(ids[ci])
         if prev is None or obj.object_id in absorbed_by or obj.object_id in parts_of:
             changed.append(obj)
-        elif prev.members != comp:
+        elif prev.members != comp or (prev.label, prev.confirmed, prev.existence) != (obj.label, obj.confirmed,
+                                                                                      obj.existence):
             changed.append(obj)
             events.append(FusionEvent("update", obj.object_id))
         elif not same_geometry(prev.box, obj.box, tol):

@@ -1,7 +1,8 @@
 """Which road or intersection a static object lies on: the rule of ``tracks.link_track`` for single points.
 
-The nearest intersection wins when within ``intersection_link_radius_m``; else the nearest road
-(ground-plane distance to its polyline) or intersection within ``link_max_distance_m``; else no link.
+The nearest intersection wins when within ``intersection_link_radius_m``; else the nearest road of any kind
+(through, dead-end or free; ground-plane distance to its polyline) or intersection within
+``link_max_distance_m``; else no link.
 Vectorised over many points (a loop closure relinks the whole map): road segments are found through a
 k-d tree over their midpoints (a segment within r of a point has its midpoint within r + half its length).
 """
@@ -19,7 +20,7 @@ from scenegraph.roads import RoadGraph
 @dataclass(frozen=True)
 class PointLink:
     kind: str  # "intersection" | "road"
-    target: int | tuple[int, int]  # intersection id, or the road's (end, end) ids
+    target: int  # intersection id or road id (``RoadGraph.intersections`` / ``RoadGraph.roads`` keys)
     distance_m: float
 
 
@@ -29,9 +30,9 @@ class RoadLinker:
         self.junction_ids = sorted(graph.intersections)
         self.junction_xy = np.array([graph.intersections[i].position[:2] for i in self.junction_ids]).reshape(-1, 2)
         a, b, owner = [], [], []
-        self.road_ends = sorted(graph.roads)
-        for k, ends in enumerate(self.road_ends):
-            line = np.asarray(graph.roads[ends].polyline, dtype=float)[:, :2]
+        self.road_ids = sorted(graph.roads)
+        for k, road_id in enumerate(self.road_ids):
+            line = np.asarray(graph.roads[road_id].polyline, dtype=float)[:, :2]
             if len(line) == 1:
                 line = np.vstack([line, line])
             a.append(line[:-1])
@@ -80,7 +81,7 @@ class RoadLinker:
                                                                     dj[k] <= self.params.link_max_distance_m):
                 out.append(PointLink("intersection", self.junction_ids[int(ij[k])], float(dj[k])))
             elif dr[k] <= self.params.link_max_distance_m:
-                out.append(PointLink("road", self.road_ends[int(ir[k])], float(dr[k])))
+                out.append(PointLink("road", self.road_ids[int(ir[k])], float(dr[k])))
             else:
                 out.append(None)
         return out

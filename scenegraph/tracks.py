@@ -10,8 +10,9 @@ Definitions:
   parked when the extent < ``parked_motion_m`` (8 m), moving otherwise;
 - a segment's label is the most frequent canonical label of its observations (ties alphabetically);
 - linking: the mean ground-plane distance of up to ``link_samples`` evenly spread positions to each
-  intersection (a point) and each road (its polyline); the nearest intersection wins when within
-  ``intersection_link_radius_m``, else the nearest road or intersection within ``link_max_distance_m``.
+  intersection (a point) and each road of any kind (its polyline: through, dead-end and free roads); the
+  nearest intersection wins when within ``intersection_link_radius_m``, else the nearest road or
+  intersection within ``link_max_distance_m``.
 """
 from __future__ import annotations
 
@@ -67,7 +68,7 @@ class TrackSet:
 class TrackLink:
     track_id: tuple
     kind: str  # "intersection" | "road"
-    target: int | tuple[int, int]  # intersection id, or the road's (end, end) ids
+    target: int  # intersection id or road id (``RoadGraph.intersections`` / ``RoadGraph.roads`` keys)
     distance_m: float
 
 
@@ -123,7 +124,7 @@ def link_track(track: Track, roads: RoadGraph, params: TrackParams = TrackParams
     pts = track.positions[np.unique(np.linspace(0, n - 1, min(params.link_samples, n)).astype(int))]
     junctions = [(float(np.linalg.norm(pts[:, :2] - np.array(i.position[:2]), axis=1).mean()), i.intersection_id)
                  for i in roads.intersections.values()]
-    streets = [(float(_point_polyline_distance(pts, r.polyline).mean()), r.ends) for r in roads.roads.values()]
+    streets = [(float(_point_polyline_distance(pts, r.polyline).mean()), road_id) for road_id, r in roads.roads.items()]
     options = [(d, "intersection", t) for d, t in junctions] + [(d, "road", t) for d, t in streets]
     if not options:
         return None

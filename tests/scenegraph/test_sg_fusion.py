@@ -158,19 +158,29 @@ def test_a_bridging_observation_merges_and_removing_it_splits():
     assert store.matches(state)
 
 
-def test_classes_never_mix_and_unfused_classes_are_ignored():
-    state = FusionState()
+def test_classes_never_mix_without_a_confusable_group_and_unfused_classes_are_ignored():
+    separate = FusionParams(confusable=())
+    state = FusionState(separate)
     state.add_observations([StaticObservation(1, "tree", box(0, 0), "k"), StaticObservation(2, "traffic sign", box(0, 0), "k"),
-                            StaticObservation(3, "pole", box(0, 0), "k")], {"k": pose()})
-    assert partition(state) == {frozenset({1}), frozenset({2})}
-    with_poles = FusionState(FusionParams(classes=("tree", "pole")))
+                            StaticObservation(3, "pole", box(0, 0), "k"), StaticObservation(4, "car", box(0, 0), "k")],
+                           {"k": pose()})
+    assert partition(state) == {frozenset({1}), frozenset({2}), frozenset({3})}  # a car is not a static object
+    (pole,) = [o for o in state.objects.values() if o.label == "pole"]
+    assert not pole.confirmed  # poles are fused (they take part in the vote) but are not an output class
+    with_poles = FusionState(FusionParams(classes=("tree", "pole"), vote_only_classes=(), min_keyframes=1))
     with_poles.add_observations([StaticObservation(3, "pole", box(0, 0), "k")], {"k": pose()})
-    assert len(with_poles) == 1
+    assert len(with_poles) == 1 and next(iter(with_poles.objects.values())).confirmed
 
 
 # --- incremental against a brute-force oracle ----------------------------------------------------------
+LINK_M = {"tree": 1.0, "traffic sign": 0.5, "traffic light": 0.5, "pole": 0.5}  # the documented defaults, restated
+CONFUSABLE = {"tree", "traffic sign", "traffic light", "pole"}
+
+
 def _oracle_partition(obs, poses, threshold) -> set[frozenset]:
-    """All pairs, boxes moved into the world by hand (yaw-only poses), networkx components."""
+    """All pairs, boxes moved into the world by hand (yaw-only poses), networkx components. Link rule as
+    documented: same class: overlap >= threshold or centres within the class's link distance; two classes of
+    the confusable group: half of the smaller box shared."""
     world = {}
     for o in obs:
         T = poses[o.keyframe]
@@ -182,7 +192,11 @@ def _oracle_partition(obs, poses, threshold) -> set[frozenset]:
     ids = sorted(world)
     for i, a in enumerate(ids):
         for b in ids[i + 1:]:
-            if world[a][0] == world[b][0] and overlap_ratio(world[a][1], world[b][1]) >= threshold:
+            (la, ga), (lb, gb) = world[a], world[b]
+            centre_m = math.dist(ga.center[:2], gb.center[:2])
+            if la == lb and (overlap_ratio(ga, gb) >= threshold or centre_m <= LINK_M.get(la, 0.0)):
+                g.add_edge(a, b)
+            elif la != lb and {la, lb} <= CONFUSABLE and overlap_ratio(ga, gb) >= 0.5:
                 g.add_edge(a, b)
     return {frozenset(c) for c in nx.connected_components(g)}
 

@@ -34,6 +34,15 @@ def polyline(*waypoints, spacing=0.7, radius=0.0) -> np.ndarray:
     return np.column_stack([xy, np.zeros(len(xy))])
 
 
+def found_id(graph) -> int:
+    (iid,) = graph.intersections
+    return iid
+
+
+def through(graph) -> list:
+    return [r for r in graph.roads.values() if None not in r.ends]
+
+
 def positions(graph) -> np.ndarray:
     return np.array([i.position for i in graph.intersections.values()]).reshape(-1, 3)
 
@@ -44,7 +53,8 @@ def test_an_l_turn_is_one_intersection_at_the_corner(radius):
     g = build_road_graph({"a": polyline((0, 0), (150, 0), (150, 150), radius=radius)})
     (found,) = positions(g)
     assert math.dist(found[:2], (150, 0)) < 8.0
-    assert g.roads == {}  # one intersection: no road between two
+    # one intersection: no through road; each leg is a dead-end road to the end of the drive (issue 14)
+    assert sorted(r.ends for r in g.roads.values()) == [(found_id(g), None)] * 2
 
 
 def test_straight_and_gently_curved_paths_have_no_intersection():
@@ -70,7 +80,7 @@ def test_two_junctions_give_one_road_deduplicated_across_agents_and_directions()
     back = polyline((200, 150), b, a, (0, -150))
     g = build_road_graph({"there": there, "back": back, "again": there + [0.5, 0.0, 0.0]})
     assert len(g.intersections) == 2
-    (road,) = g.roads.values()
+    (road,) = through(g)  # plus the dead-end legs before a and after b
     assert road.traversals == 3 and road.agents == ("again", "back", "there")
     assert 190 < road.length_m < 215
     ends = [g.intersections[i].position[:2] for i in road.ends]
@@ -272,3 +282,140 @@ def test_turn_points_of_one_agent_alone_form_an_intersection():
     params = RoadParams()
     g = build_road_graph({"a": polyline((0, 0), (150, 0), (150, 150))}, params)
     assert g.intersections[next(iter(g.intersections))].n_turn_points >= params.dbscan_min_samples
+
+
+# --- the complete road layer (issue 14): dead ends, free roads, stable road ids -------------------------
+def _road_at(graph, end_xy) -> "Road":
+    """The road whose free end (its polyline's last vertex) is nearest ``end_xy``."""
+    return min(graph.roads.values(), key=lambda r: math.dist(r.polyline[-1, :2], end_xy))
+
+
+def _analytic(graph, road, corner, end) -> float:
+    """Oracle: the arm is straight, so its length from the intersection is the distance from the found centre
+    (checked to be near the true ``corner``) to the free ``end``."""
+    centre = graph.intersections[road.ends[0]].position[:2]
+    assert math.dist(centre, corner) < 8.0
+    return math.dist(centre, end)
+
+
+def _snapshot(graph) -> dict:
+    return {i: (r.ends, round(r.length_m, 6), r.traversals, r.agents, r.polyline.round(6).tolist())
+            for i, r in graph.roads.items()}
+
+
+T_DRIVES = {"west_to_south": polyline((-150, 0), (0, 0), (0, -120)),
+            "east_to_south": polyline((150, 0), (0, 0), (0, -120))}  # the south arm ends at (0, -120)
+
+
+def test_a_t_junction_with_a_dead_end_arm_has_three_dead_end_roads():
+    g = build_road_graph(T_DRIVES)
+    iid = found_id(g)
+    assert len(g.roads) == 3 and all(r.ends == (iid, None) and r.kind == "dead_end" for r in g.roads.values())
+    for end, agents in (((-150, 0), ("west_to_south",)), ((150, 0), ("east_to_south",)),
+                        ((0, -120), ("east_to_south", "west_to_south"))):
+        road = _road_at(g, end)
+        assert road.agents == agents and road.traversals == len(agents)
+        assert np.allclose(road.polyline[0], g.intersections[iid].position)  # starts at its intersection
+        assert math.dist(road.polyline[-1, :2], end) < 1e-6  # ends where the drive did (the true last pose)
+        assert abs(road.length_m - _analytic(g, road, (0, 0), end)) < 1.0
+        stored = np.sum(np.linalg.norm(np.diff(road.polyline[:, :2], axis=0), axis=1))  # thinned to 5 m vertices
+        assert road.length_m == pytest.approx(stored, abs=1.0)
+    assert nx.number_of_edges(g.to_networkx()) == 0  # no two intersections are joined
+
+
+def test_an_l_turn_with_both_ends_free_is_two_roads_of_the_legs_lengths():
+    g = build_road_graph({"a": polyline((0, 0), (150, 0), (150, 150))})
+    iid = found_id(g)
+    for end in ((0, 0), (150, 150)):
+        road = _road_at(g, end)
+        assert road.ends == (iid, None) and abs(road.length_m - _analytic(g, road, (150, 0), end)) < 1.0
+    assert sum(r.length_m for r in g.roads.values()) == pytest.approx(300, abs=10)  # the corner is cut
+
+
+@pytest.mark.parametrize("length", [50.0, 73.0, 300.0])
+def test_a_straight_street_with_no_intersection_is_one_free_road(length):
+    g = build_road_graph({"a": polyline((0, 0), (length, 0))})
+    (road,) = g.roads.values()
+    assert not g.intersections and road.ends == (None, None) and road.kind == "free"
+    assert road.length_m == pytest.approx(length, abs=1e-6)  # straight: the analytic length exactly
+    assert math.dist(road.polyline[0, :2], (0, 0)) < 1e-9 and math.dist(road.polyline[-1, :2], (length, 0)) < 1e-6
+    assert build_road_graph({"a": polyline((0, 0), (40, 0))}).roads == {}  # shorter than min_free_road_m
+
+
+@pytest.mark.parametrize("legs", [(25, 25), (30, 20), (40, 10), (12.5, 37.5)])
+def test_every_drive_of_50_m_gives_a_road(legs):
+    a, b = legs
+    g = build_road_graph({"a": polyline((0, 0), (a, 0), (a, b))})
+    assert g.roads, (legs, len(g.intersections))
+
+
+def test_two_agents_driving_one_dead_end_street_in_opposite_directions_make_one_road():
+    # the street north of (0, 0) ends at (0, 120): "in" drives into it, "out" drives out of it and turns east
+    g = build_road_graph({"in": polyline((-150, 0), (0, 0), (0, 120)), "out": polyline((0, 118), (0, 0), (150, 0))})
+    iid = found_id(g)
+    north = [r for r in g.roads.values() if r.polyline[-1, 1] > 100]
+    assert len(g.roads) == 3 and len(north) == 1
+    (road,) = north
+    assert road.ends == (iid, None) and road.agents == ("in", "out") and road.traversals == 2
+    assert abs(road.length_m - _analytic(g, road, (0, 0), (0, 120))) < 1.0  # the longer traversal
+
+
+def test_the_same_street_without_an_intersection_from_two_agents_is_one_road():
+    g = build_road_graph({"a": polyline((0, 0), (300, 0)), "b": polyline((250, 1.5), (-20, 1.5))})
+    (road,) = g.roads.values()
+    assert road.ends == (None, None) and road.agents == ("a", "b") and road.length_m == pytest.approx(300)
+
+
+def test_road_ids_survive_a_small_pose_perturbation():
+    rng = np.random.default_rng(4)
+    first = build_road_graph(first_inputs())
+    # the east arm of the T is the start of the street to (200, 0): driven part way, it is that through road
+    assert sorted(str(r.ends) for r in first.roads.values()) == ["(1, 2)", "(1, None)", "(1, None)", "(2, None)"]
+    moved = {k: v + rng.normal(0, 0.1, v.shape) + [0.7, -0.4, 0.0] for k, v in first_inputs().items()}
+    second = build_road_graph(moved, previous=first)
+    assert second.roads_added == () and second.roads_removed == ()  # the diff is empty
+    assert set(second.roads) == set(first.roads)
+    for i, r in first.roads.items():
+        assert second.roads[i].ends == r.ends and abs(second.roads[i].length_m - r.length_m) < 3.0
+        assert math.dist(second.roads[i].polyline[-1, :2], r.polyline[-1, :2]) < 2.0
+    third = build_road_graph(moved, previous=second)
+    assert _snapshot(third) == _snapshot(second)  # recomputing the same input changes nothing
+
+
+def first_inputs() -> dict:
+    return {**T_DRIVES, "through": polyline((-150, 2), (150, 2)),
+            "x": polyline((0, -150), (0, 0), (200, 0), (200, 150))}
+
+
+def test_a_dead_end_keeps_its_id_as_the_drive_goes_on_and_when_it_becomes_a_through_road():
+    path = polyline((0, -150), (0, 0), (200, 0), (200, 150))
+    k = next(i for i, p in enumerate(path) if p[0] >= 120)  # stopped 120 m down the second street
+    first = build_road_graph({"a": path[:k]})
+    east = _road_at(first, (120, 0))
+    assert east.ends == (found_id(first), None) and abs(east.length_m - 120) < 4
+    second = build_road_graph({"a": path[:k + 40]}, previous=first)  # 28 m further
+    assert second.roads_added == second.roads_removed == () and second.roads[east.road_id].length_m > east.length_m + 20
+    third = build_road_graph({"a": path}, previous=second)  # turns at (200, 0): a second intersection
+    assert third.roads[east.road_id].kind == "through" and len(third.intersections) == 2
+    assert third.roads_removed == () and len(third.roads_added) == 1  # only the new leg north of (200, 0)
+    assert third.roads[third.roads_added[0]].ends[1] is None
+
+
+def test_deleted_road_ids_are_not_reused():
+    first = build_road_graph({"a": polyline((0, 0), (300, 0))})
+    gone = build_road_graph({"a": polyline((0, 500), (0, 800))}, previous=first)
+    assert gone.roads_removed == tuple(first.roads) and not set(gone.roads) & set(first.roads)
+    back = build_road_graph({"a": polyline((0, 0), (300, 0))}, previous=gone)
+    assert not set(back.roads) & set(first.roads)
+
+
+def test_roads_do_not_depend_on_agent_order_or_driving_direction():
+    drives = first_inputs()
+    ref = _snapshot(build_road_graph(drives))
+    for order in (list(drives)[::-1], sorted(drives, key=lambda k: k[::-1])):
+        assert _snapshot(build_road_graph({k: drives[k] for k in order})) == ref
+    # driven backwards: the same streets; lengths within the 1-2 m by which a reversed turn's centre may shift
+    back = sorted(build_road_graph({k: v[::-1] for k, v in drives.items()}).roads.values(), key=lambda r: r.road_id)
+    fwd = sorted(build_road_graph(drives).roads.values(), key=lambda r: r.road_id)
+    assert [(r.ends, r.agents, r.traversals) for r in back] == [(r.ends, r.agents, r.traversals) for r in fwd]
+    assert np.allclose([r.length_m for r in back], [r.length_m for r in fwd], atol=2.0)

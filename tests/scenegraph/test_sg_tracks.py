@@ -65,8 +65,8 @@ def _polyline(*w, spacing=1.0):
 
 def test_tracks_link_to_the_nearest_road_or_intersection():
     roads = build_road_graph({"a": _polyline((0, -150), (0, 0), (200, 0), (200, 150))})
-    assert len(roads.intersections) == 2 and len(roads.roads) == 1
-    (road,) = roads.roads
+    assert len(roads.intersections) == 2 and len(roads.roads) == 3  # a through road between two dead-end legs
+    (road,) = [k for k, r in roads.roads.items() if None not in r.ends]
     near_junction = {i: x for i, x in roads.intersections.items() if np.hypot(*x.position[:2]) < 10}
     obs = (observations(line((90, 3), (110, 3), 20), instance=1)  # along the road, 3 m off
            + observations(line((2, 2), (3, 2), 5), instance=2)  # at the first junction
@@ -75,3 +75,25 @@ def test_tracks_link_to_the_nearest_road_or_intersection():
     assert links[1].kind == "road" and links[1].target == road and 2.5 < links[1].distance_m < 3.5
     assert links[2].kind == "intersection" and links[2].target in near_junction
     assert 3 not in links
+
+
+def test_tracks_and_points_link_to_dead_end_and_free_roads_or_the_intersection():
+    from scenegraph.links import RoadLinker
+
+    roads = build_road_graph({"l": _polyline((0, 0), (150, 0), (150, 150)),
+                              "straight": _polyline((0, 400), (200, 400))})
+    (junction,) = roads.intersections
+    by_kind = {}
+    for k, r in roads.roads.items():
+        by_kind.setdefault(r.kind, []).append(k)
+    (west,) = [k for k in by_kind["dead_end"] if roads.roads[k].polyline[-1, 0] < 10]
+    (free,) = by_kind["free"]
+    obs = (observations(line((40, -5), (60, -5), 20), instance=1)  # on the west leg: a dead end
+           + observations(line((150, 2), (151, 2), 5), instance=2)  # at the corner
+           + observations(line((90, 396), (110, 396), 20), instance=3))  # on the street with no intersection
+    links = {link.track_id[1]: link for link in link_tracks(build_tracks(obs), roads)}
+    assert (links[1].kind, links[1].target) == ("road", west) and 4.5 < links[1].distance_m < 5.5
+    assert (links[2].kind, links[2].target) == ("intersection", junction)
+    assert (links[3].kind, links[3].target) == ("road", free)
+    points = RoadLinker(roads).link([(50, -5, 0), (150, 2, 0), (100, 396, 0)])  # static objects: the same rule
+    assert [(p.kind, p.target) for p in points] == [("road", west), ("intersection", junction), ("road", free)]

@@ -102,3 +102,37 @@ def test_read_only_queries_through_an_open_store(store, city):
         with pytest.raises(StoreError):
             readonly_query(store, statement)
     assert readonly_query(store, "SELECT count(*) FROM agents").rows == ((1,),)
+
+
+def test_roads_view_shows_dead_ends_and_free_roads_with_their_own_polylines(store, city):
+    """Issue 14: a road with one intersection (dead end) or none (a drive past no intersection) is in ``roads``,
+    with NULL ends; geom is the stored polyline (2D), whose length is checked against the vertices by hand."""
+    dead_line = [[30.0, 40.0, 0.0], [30.0, 70.0, 0.0], [70.0, 70.0, 1.0]]  # 30 + 40 m; z is ignored
+    free_line = [[200.0, 0.0, 0.0], [260.0, 0.0, 0.0]]
+    with store.graph_revision("observation", "dead ends") as g:
+        dead = g.create_node("road", "road", position=(30, 70, 0), label="road",
+                             attributes={"road_id": 2, "kind": "dead_end", "ends": [9, None], "length_m": 70.0,
+                                         "polyline": dead_line})
+        g.add_edge(dead, city["i2"], "road_from")
+        free = g.create_node("road", "road", position=(230, 0, 0), label="road",
+                             attributes={"road_id": 3, "kind": "free", "ends": [None, None], "length_m": 60.0,
+                                         "polyline": free_line})
+    got = rows(store, "SELECT road_id, from_intersection, to_intersection, length_m, road_kind, "
+                      "ST_Length(geom), ST_X(ST_StartPoint(geom)) FROM roads ORDER BY road_id")
+    assert [r[:5] for r in got] == [(city["road"], city["i1"], city["i2"], None, None),
+                                    (dead, city["i2"], None, 70.0, "dead_end"), (free, None, None, 60.0, "free")]
+    assert [round(r[5], 6) for r in got] == [50.0, 70.0, 60.0] and got[1][6] == 30.0
+    # spatial filters mix the polylines with points (same SRID on PostGIS)
+    near = rows(store, "SELECT road_id FROM roads WHERE ST_Distance(geom, ST_Point(65, 75)) < 10")
+    assert near == [(dead,)]
+    with store.graph_revision("observation", "drop") as g:
+        g.delete_node(city["i2"])  # its edges end: the dead end stays, with no intersection at all
+    now = dict((r[0], r[1:]) for r in rows(store, "SELECT road_id, from_intersection, to_intersection FROM roads"))
+    assert now[dead] == (None, None) and now[city["road"]] == (city["i1"], None)
+    history = rows(store, f"SELECT version, from_intersection, valid_to FROM roads_history WHERE road_id = {dead}")
+    assert history == [(1, city["i2"], None)]  # one version; its ends are those live when it began
+
+
+def test_roads_views_are_readable_by_user_sql(store, city):
+    result = store.user_sql().run("SELECT count(*) FROM roads_history", max_rows=10, timeout_s=10)
+    assert result.rows == ((1,),)
