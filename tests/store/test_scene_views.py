@@ -136,3 +136,19 @@ def test_roads_view_shows_dead_ends_and_free_roads_with_their_own_polylines(stor
 def test_roads_views_are_readable_by_user_sql(store, city):
     result = store.user_sql().run("SELECT count(*) FROM roads_history", max_rows=10, timeout_s=10)
     assert result.rows == ((1,),)
+
+
+def test_objects_view_shows_evidence(store):
+    """Migration 0008: `confirmed` and `existence` columns from the fusion's attributes (NULL when absent)."""
+    with store.graph_revision("observation", "evidence") as g:
+        believed = g.create_node("static", "tree", position=(1, 2, 0), label="tree",
+                                 attributes={"confirmed": True, "existence": 0.93})
+        candidate = g.create_node("static", "tree", position=(9, 2, 0), label="tree",
+                                  attributes={"confirmed": False, "existence": 0.4})
+        old_style = g.create_node("static", "tree", position=(20, 2, 0), label="tree")
+    got = {r[0]: (r[1], r[2]) for r in rows(store, "SELECT object_id, confirmed, existence FROM objects")}
+    assert got[believed] == (True, pytest.approx(0.93)) and got[candidate] == (False, pytest.approx(0.4))
+    assert got[old_style] == (None, None)
+    assert [r[0] for r in rows(store, "SELECT object_id FROM objects WHERE confirmed")] == [believed]
+    assert store.user_sql().run("SELECT count(*) FROM objects_history WHERE confirmed", max_rows=1,
+                                timeout_s=10).rows == ((1,),)
