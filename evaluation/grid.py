@@ -140,8 +140,8 @@ def tables(grid: GridResult) -> str:
     t3 = [(f"{p} {k}", so(part, key)) for part, p in (("any", "ANY"), ("all", "ALL"))
           for key, k in (("precision", "P"), ("recall", "R"), ("miou", "mIoU"))]
     it = lambda part, key: (lambda r: (r.report["intersections"] if part == "all" else
-                                       r.report["intersections"]["turned"])[key])
-    t4 = [(f"{p} {k}", it(part, key)) for part, p in (("all", "all"), ("turned", "turned"))
+                                       r.report["intersections"][part])[key])
+    t4 = [(f"{p} {k}", it(part, key)) for part, p in (("all", "all"), ("turned", "turned"), ("strict", "strict"))
           for key, k in (("precision", "P"), ("recall", "R"), ("f1", "F1"))]
     other = [("loops intra", lambda r: r.report["loop_closures"]["intra"]),
              ("loops inter", lambda r: r.report["loop_closures"]["inter"]),
@@ -157,8 +157,9 @@ def tables(grid: GridResult) -> str:
            "observed by every agent, predictions = objects fused from every agent's observations", "",
            *_rows(grid, t3[:3]), "", *_rows(grid, t3[3:]),
            "", "**Table IV (intersections)** - paper protocol: nearest reference, correct under 50 m; all = junctions "
-           "an agent passed (within 15 m), turned = junctions where an agent turned by more than 45 degrees", "",
-           *_rows(grid, t4[:3]), "", *_rows(grid, t4[3:]),
+           "an agent passed (within 15 m), turned = junctions where an agent turned by more than 45 degrees; strict = "
+           "one to one, correct under 15 m, against all passed", "",
+           *_rows(grid, t4[:3]), "", *_rows(grid, t4[3:6]), "", *_rows(grid, t4[6:]),
            "", "**Loop closures, maps and scene-graph events** (merge right: the merged nodes' observations belong to "
            "one ground-truth object; split right: the parts belong to different ones)", "",
            *_rows(grid, other[:4]), "", *_rows(grid, other[4:])]

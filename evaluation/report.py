@@ -19,6 +19,7 @@ import numpy as np
 
 from evaluation.groundtruth import GroundTruth
 from scenegraph.boxes import GroundBox
+from scenegraph.config import EvalParams
 from scenegraph.evaluate import LabelledBox, intersection_scores, static_object_scores
 from slam.metrics import kitti_relative_error, umeyama_rigid
 
@@ -91,6 +92,7 @@ class RunReport:
     static_all: ObjectScores
     intersections_all: IntersectionScores
     intersections_turned: IntersectionScores
+    intersections_strict: IntersectionScores  # one to one within STRICT_JUNCTION_M, against every junction passed
     tracks: int
     parked: int
     events: dict
@@ -120,6 +122,7 @@ class RunReport:
             "maps_joined": self.maps_joined, "maps": self.maps,
             "static_objects": {**obj(self.static_any), "seen_by_all_agents": obj(self.static_all)},
             "intersections": {**inter(self.intersections_all), "turned": inter(self.intersections_turned),
+                              "strict": inter(self.intersections_strict),
                               "missed_turned_xy": [list(map(r, p)) for p in self.intersections_turned.missed_xy]},
             "dynamic_tracks": {"count": self.tracks, "parked": self.parked, "moving": self.tracks - self.parked},
             "events": {k: int(self.events.get(k, 0)) for k in ("merge", "split", "retransform")}
@@ -221,13 +224,18 @@ def object_scores(nodes, seen, everything) -> ObjectScores:
     return ObjectScores(len(predicted), len(seen), precision.precision, recall.recall, precision.diagnostics["mIoU"])
 
 
-def junction_scores(predicted: np.ndarray, reference: np.ndarray) -> IntersectionScores:
-    s = intersection_scores(predicted, reference)
+STRICT_JUNCTION_M = 15.0
+STRICT_JUNCTIONS = EvalParams(intersection_match_m=STRICT_JUNCTION_M, intersections_one_to_one=True)
+
+
+def junction_scores(predicted: np.ndarray, reference: np.ndarray, params: EvalParams = EvalParams()) -> IntersectionScores:
+    """Paper protocol by default (nearest reference under 50 m); ``STRICT_JUNCTIONS``: one to one under 15 m."""
+    s = intersection_scores(predicted, reference, params)
     missed = ()
     if len(reference):
         d = (np.full(len(reference), np.inf) if len(predicted) == 0 else
              np.linalg.norm(reference[:, None, :2] - np.asarray(predicted)[None, :, :2], axis=2).min(axis=1))
-        missed = tuple(tuple(float(v) for v in p[:2]) for p in reference[d >= 50.0])
+        missed = tuple(tuple(float(v) for v in p[:2]) for p in reference[d >= params.intersection_match_m])
     return IntersectionScores(s.n_predicted, s.n_reference, s.precision, s.recall, s.f1, missed)
 
 
@@ -284,6 +292,7 @@ def compute_report(inputs: ReportInputs, gt: GroundTruth, timing: dict | None = 
         len(set(map_of.values())), static_any, static_all,
         junction_scores(P, J_est[np.asarray(passed, int)]),
         junction_scores(P, J_est[np.asarray(turned, int)]),
+        junction_scores(P, J_est[np.asarray(passed, int)], STRICT_JUNCTIONS),
         len(inputs.tracks), sum(inputs.tracks), dict(inputs.events),
         f"ground truth moved into the estimate's frame: rigid Umeyama alignment in the ground plane (yaw + translation) "
         f"per map over its keyframe positions "

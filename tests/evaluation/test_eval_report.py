@@ -133,6 +133,15 @@ def test_intersections_paper_protocol(run):
     assert bad["error_m"] == pytest.approx(2.0, abs=1e-3) and bad["error_deg"] == pytest.approx(0.0, abs=1e-3)
 
 
+def test_intersections_strict_protocol_is_one_to_one_within_15_m(run):
+    """The same run, strict: the prediction 3 m from corner a0 counts once, the 40 m neighbour not at all."""
+    strict = compute_report(*run[:2]).intersections_strict
+    assert (strict.count, strict.reference) == (2, 2)
+    assert (strict.precision, strict.recall) == (pytest.approx(0.5), pytest.approx(0.5))
+    assert strict.f1 == pytest.approx(0.5)
+    assert compute_report(*run[:2]).to_dict()["intersections"]["strict"]["f1"] == pytest.approx(0.5)
+
+
 def test_unjoined_maps_are_aligned_separately_and_reported():
     gt = {("a", i): pose(4.0 * i, 0.0, 0.0) for i in range(10)} | {("b", i): pose(0.0, 4.0 * i, math.pi / 2) for i in range(10)}
     est = {k: (pose(50, 0, 1.0) if k[0] == "a" else pose(-80, 20, -2.0)) @ T for k, T in gt.items()}
