@@ -7,7 +7,7 @@ PROTOS := $(wildcard proto/urbansg/v1/*.proto)
 STUBS  := urbansg/v1/ingest_pb2.py
 DATA   ?= $(abspath ../shared/data)
 
-.PHONY: setup system system-postgres system-test proto demo test bench clean
+.PHONY: setup system system-postgres system-test proto demo test test-faults bench clean
 
 setup: system $(STAMP) $(STUBS)
 
@@ -38,7 +38,11 @@ demo: setup
 	$(BIN)/urbansg demo
 
 test: setup system-test
-	URBANSG_DATA=$${URBANSG_DATA:-$(DATA)} $(BIN)/python -m pytest
+	URBANSG_DATA=$${URBANSG_DATA:-$(DATA)} $(BIN)/python -m pytest -m "not faults"
+
+# the long fault-injection suite (SIGKILL cycles, disk full, read-only file system, load): CI runs it after `make test`
+test-faults: setup system-test
+	URBANSG_DATA=$${URBANSG_DATA:-$(DATA)} $(BIN)/python -m pytest -m faults
 
 bench: setup system-postgres
 	$(BIN)/python -m bench

@@ -26,6 +26,7 @@ BENCHMARKS: dict[str, list[str]] = {
     "slam": [],
     "scenegraph": [],
     "query": [],
+    "load": [],
 }
 # smaller sizes for a quick look (--quick): same code paths, minutes instead of tens of minutes
 QUICK: dict[str, list[str]] = {
@@ -36,6 +37,7 @@ QUICK: dict[str, list[str]] = {
     "slam": ["--sizes", "5000"],
     "scenegraph": ["--observations", "10000", "--moves", "1000,10000"],
     "query": ["--versions", "200000", "--queries", "100"],
+    "load": ["--seconds", "20"],
 }
 
 

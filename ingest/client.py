@@ -13,7 +13,7 @@ import logging
 import queue
 import threading
 import time
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from dataclasses import dataclass, field
 
 import grpc
@@ -128,6 +128,10 @@ class AgentClient:
         self._retry_timeout_s = retry_timeout_s
         self._attempts: dict[int, tuple[int, float]] = {}  # request id -> (sends so far, first send, monotonic)
         self._retrying = 0  # messages pausing before they are queued again
+        # A broken stream's request generator can dequeue one more message after the next stream took its resend
+        # snapshot; it hands such a message to the live stream here instead of to the dead call (that lost it).
+        self._carry: deque = deque()
+        self._generation = 0  # of the live stream's request generator
         self._last_break = grpc.StatusCode.UNAVAILABLE  # code of the last broken stream
         self._channel = channel_for(address, token, root_certificates)
         self._stub = ingest_pb2_grpc.IngestServiceStub(self._channel)
@@ -173,13 +177,13 @@ class AgentClient:
 
     def pending(self) -> int:
         with self._lock:
-            return len(self._unacked) + self._retrying + self._send_queue.qsize()
+            return len(self._unacked) + self._retrying + len(self._carry) + self._send_queue.qsize()
 
     def flush(self, timeout: float = 60.0) -> bool:
         """Wait until every queued message is acknowledged (or finally rejected, or given up)."""
         deadline = time.monotonic() + timeout
         with self._lock:
-            while self._unacked or self._retrying or not self._send_queue.empty():
+            while self._unacked or self._retrying or self._carry or not self._send_queue.empty():
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
                     return False
@@ -203,6 +207,8 @@ class AgentClient:
     def _requests(self, stream_done: threading.Event):
         """Resend what is unacknowledged, then new messages, until closing or the stream ends."""
         with self._lock:
+            self._generation += 1
+            generation = self._generation
             resend = [request for request, _ in self._unacked.values()]
         for request in resend:
             with self._lock:
@@ -217,16 +223,28 @@ class AgentClient:
         while not self._closing.is_set() and not stream_done.is_set():
             if not self._in_flight.acquire(timeout=0.05):
                 continue
-            try:
-                request = self._send_queue.get(timeout=0.05)
-            except queue.Empty:
+            request = self._next_request()
+            if request is None:
                 self._in_flight.release()
                 continue
             with self._lock:
+                if generation != self._generation:  # this stream is dead and a newer one runs: it sends this
+                    self._carry.appendleft(request)
+                    self._in_flight.release()
+                    return
                 self._unacked[request.request_id] = (request, time.monotonic())
                 self._count_send(request.request_id)
             self.stats.sent += 1
             yield request
+
+    def _next_request(self) -> ingest_pb2.IngestRequest | None:
+        with self._lock:
+            if self._carry:
+                return self._carry.popleft()
+        try:
+            return self._send_queue.get(timeout=0.05)
+        except queue.Empty:
+            return None
 
     def _run(self) -> None:
         backoff = self._backoff[0]
