@@ -82,6 +82,9 @@ class SlamEngine:
         self.loop_edges: list[LoopEdge] = []
         self.verifications = 0  # GICP verifications attempted (accepted ones are in loop_edges)
         self.since_batch = 0
+        # matches between maps are confirmed along the sequence, which allows the looser fitness of head-on views
+        self._join_config = config.model_copy(update={"verify_max_fitness": config.verify_max_fitness_join}) \
+            if config.join_confirmations > 0 else config
 
     # -- public ----------------------------------------------------------------------------
     def add_keyframe(self, agent_id: str, seq: int, arrival: int, T_odom_keyframe: np.ndarray, desc: np.ndarray,
@@ -222,11 +225,19 @@ class SlamEngine:
             if cand.distance > cfg.sc_threshold:
                 break
             if self._plausible(key, cand.key):
-                T_init = yaw_matrix(sc.yaw_of_shift(cand.shift, self.params))
-                edge = self._verify(arrival, cand.key, key, T_init, "scancontext", cand.distance, scan)
-                if edge is not None:
-                    return [edge]
-                break  # one verification per keyframe and kind bounds the worker's cost
+                yaw = sc.yaw_of_shift(cand.shift, self.params)
+                joining = self.maps.map_of(self.nodes[cand.key][0]) != self.maps.map_of(agent_id)
+                # A street looks alike from both ends: a view driven the other way often has its best
+                # column shift half a turn off, so the half turn is the second hypothesis.
+                for turn in (0.0, np.pi) if cfg.verify_half_turn else (0.0,):
+                    edge = self._verify(arrival, cand.key, key, yaw_matrix(yaw + turn), "scancontext", cand.distance,
+                                        scan, self._join_config if joining else cfg)
+                    if edge is None:
+                        continue
+                    confirmations = self._confirm_join(arrival, cand.key, key, edge.T_target_source) if joining else []
+                    if confirmations is not None:
+                        return [edge, *confirmations]
+                break  # one candidate per keyframe and kind bounds the worker's cost
         return self._proximity(agent_id, key, arrival, scan)
 
     def _plausible(self, key: int, cand: int) -> bool:
@@ -256,7 +267,7 @@ class SlamEngine:
         return [] if edge is None else [edge]
 
     def _verify(self, arrival: int, target: int, source: int, T_init: np.ndarray, kind: str, sc_distance: float,
-                scan: PreparedScan | None) -> LoopEdge | None:
+                scan: PreparedScan | None, config: SlamConfig | None = None) -> LoopEdge | None:
         t0 = time.perf_counter()
         self.verifications += 1
         try:
@@ -264,7 +275,7 @@ class SlamEngine:
             if callable(scan) and source not in self._scans:
                 self._cache_scan(source, scan())
             source_scan = self._scan(source)
-            verdict = verify_loop(target_scan, source_scan, T_init, self.config)
+            verdict = verify_loop(target_scan, source_scan, T_init, config or self.config)
         finally:
             self.timings.verification += time.perf_counter() - t0
         if not verdict.accepted:
@@ -272,6 +283,56 @@ class SlamEngine:
         (ta, ts), (sa, ss) = self.nodes[target], self.nodes[source]
         return LoopEdge(arrival, ta, ts, sa, ss, verdict.T_target_source, kind, sc_distance, verdict.fitness,
                         verdict.inlier_ratio)
+
+    def _confirm_join(self, arrival: int, target: int, source: int, T_target_source: np.ndarray) -> list[LoopEdge] | None:
+        """Sequence consistency of a loop that would join two maps: the query agent's earlier keyframes
+        (``join_confirmations`` of them, ``join_confirm_spacing`` apart) must also verify against the target
+        map at the transform this loop implies. Returns their loop edges, applied after the joining one (kind
+        "proximity": each pairs a keyframe with the target-map keyframe nearest its predicted pose), or None
+        when the join is not confirmed. A wrong place that happens to align (a repetitive street, a view
+        matched the wrong way round) does not line up along the sequence; loops within a map are checked by
+        the optimiser's robust kernel instead. Stateless, so a replay rebuilds the same graph."""
+        cfg = self._join_config
+        agent_id = self.nodes[source][0]
+        map_t, map_s = self.maps.map_of(self.nodes[target][0]), self.maps.map_of(agent_id)
+        if cfg.join_confirmations <= 0 or map_t == map_s:
+            return []
+        chosen, last = [], self.travel[source]
+        for k in reversed(self.agents[agent_id].keys[:-1]):
+            if last - self.travel[k] >= cfg.join_confirm_spacing:
+                chosen.append(k)
+                last = self.travel[k]
+                if len(chosen) == cfg.join_confirmations:
+                    break
+        if len(chosen) < cfg.join_confirmations:
+            return None
+        D = self.graph.pose(target) @ T_target_source @ np.linalg.inv(self.graph.pose(source))  # source map -> target map
+        members = [self.agents[a].index for a in self.maps.agents_in(map_t)]
+        in_target = np.flatnonzero(np.isin(self._node_agent.view[:source], members))
+        t0 = time.perf_counter()
+        edges = []
+        try:
+            for k in chosen:
+                predicted = D @ self.graph.pose(k)
+                dist = np.linalg.norm(self._positions[in_target] - predicted[:3, 3][None], axis=1)
+                if len(dist) == 0 or dist.min() > cfg.join_confirm_max_dist:
+                    return None
+                near = int(in_target[int(dist.argmin())])
+                T_init = np.linalg.inv(self.graph.pose(near)) @ predicted
+                self.verifications += 1
+                verdict = verify_loop(self._scan(near), self._scan(k), T_init, cfg)
+                if not verdict.accepted:
+                    return None
+                E = np.linalg.inv(T_init) @ verdict.T_target_source
+                angle = np.degrees(np.arccos(np.clip((np.trace(E[:3, :3]) - 1) / 2, -1, 1)))
+                if np.linalg.norm(E[:3, 3]) > cfg.join_confirm_t or angle > cfg.join_confirm_r:
+                    return None
+                (ta, ts), (sa, ss) = self.nodes[near], self.nodes[k]
+                edges.append(LoopEdge(arrival, ta, ts, sa, ss, verdict.T_target_source, "proximity", float("nan"),
+                                      verdict.fitness, verdict.inlier_ratio))
+            return edges
+        finally:
+            self.timings.verification += time.perf_counter() - t0
 
     # -- scans -------------------------------------------------------------------------------
     def _cache_scan(self, key: int, scan: PreparedScan) -> None:

@@ -79,12 +79,26 @@ def keyframe_record(agent_id: str, seq: int, stamp: float, T_odom: np.ndarray, p
 def simulate_keyframes(spec: str = "sim:procedural?seed=3", agents: int = 3, spacing: float = 4.0,
                        max_keyframes: int | tuple[int, ...] = 60, voxel: float = 0.4, max_range: float = 70.0,
                        azimuth_steps: int = 900, seed: int = 0, offsets=DEFAULT_OFFSETS,
-                       drift: DriftModel = DriftModel(), start_keyframe: int | tuple[int, ...] = 0) -> SimKeyframes:
-    """Keyframes of ``agents`` simulated agents (``max_keyframes`` / ``start_keyframe`` per agent or for all)."""
+                       drift: DriftModel = DriftModel(), start_keyframe: int | tuple[int, ...] = 0,
+                       route_nodes: tuple[tuple, ...] | None = None, frames: int = 1) -> SimKeyframes:
+    """Keyframes of ``agents`` simulated agents (``max_keyframes`` / ``start_keyframe`` per agent or for all).
+
+    ``route_nodes``: explicit routes instead of the planned ones, one road-graph node path per agent (agent i
+    drives path i in the driving-side lane, starting ``stagger`` seconds after agent i - 1), e.g. one street
+    in opposite directions. ``frames``: the simulation's length in LiDAR frames (10 Hz), which sets how long
+    routes=showcase plans its routes (the keyframes themselves follow ``max_keyframes``)."""
     from datasets.spec import build_simulation
     from sim.lidar import Lidar, LidarModel
 
-    sim = build_simulation(spec, agents=agents, frames=1, cameras=0)
+    sim = build_simulation(spec, agents=agents, frames=frames, cameras=0)
+    if route_nodes is not None:
+        from sim.routes import GraphRoute
+
+        if len(route_nodes) != agents:
+            raise ValueError(f"route_nodes: {len(route_nodes)} paths for {agents} agents")
+        sim.routes = [GraphRoute.from_nodes(sim.world.graph, list(nodes), sim.world.layout.drive_side,
+                                            sim.config.speed, i * sim.config.stagger_s, sim.config.corner_accel)
+                      for i, nodes in enumerate(route_nodes)]
     lidar = Lidar(sim.caster, LidarModel(azimuth_steps=azimuth_steps))
     limits = max_keyframes if isinstance(max_keyframes, tuple) else (max_keyframes,) * agents
     starts = start_keyframe if isinstance(start_keyframe, tuple) else (start_keyframe,) * agents

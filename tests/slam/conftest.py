@@ -49,3 +49,29 @@ def subset_run(sim_keyframes):
     from slam_testkit import SUBSET, run_engine
 
     return run_engine(sim_keyframes, SlamConfig(batch_keyframes=8), records=sim_keyframes.records[:SUBSET])
+
+
+@pytest.fixture(scope="session")
+def opposite_keyframes(pytestconfig):
+    """Two agents whose only overlap is one ~260 m street driven in opposite directions (procedural city,
+    seed 3: agent0 drives the street x ~ 90 m northwards from y = 0, agent1 comes from y = 371 southwards
+    and drives the whole of it), default drift, odometry frames offset like the other tests'. Cached (~5 s)."""
+    import hashlib
+    import pickle
+    from pathlib import Path
+
+    import sim
+    import slam.simdata
+    from slam.simdata import simulate_keyframes
+
+    params = dict(spec="sim:procedural?seed=3", agents=2, spacing=4.0, max_keyframes=200, azimuth_steps=700,
+                  seed=1, route_nodes=((6, 7, 8, 9), (10, 9, 8, 7, 6)), start_keyframe=(0, 20))
+    sources = [Path(slam.simdata.__file__), *sorted(Path(sim.__file__).parent.glob("*.py"))]
+    source = b"".join(p.read_bytes() for p in sources)
+    digest = hashlib.sha256(repr(sorted(params.items())).encode() + source).hexdigest()[:16]
+    path = pytestconfig.cache.mkdir("urbansg-slam-sim") / f"opposite-{digest}.pkl"
+    if path.exists():
+        return pickle.loads(path.read_bytes())
+    data = simulate_keyframes(**params)
+    path.write_bytes(pickle.dumps(data))
+    return data

@@ -113,3 +113,19 @@ def test_a_match_that_cannot_tell_where_along_a_street_canyon_is_rejected(recess
         assert not verdict.accepted and verdict.reason.startswith("degenerate"), verdict.reason
         lax = verify_loop(target, source, np.eye(4), SlamConfig(verify_min_eigenvalue=0.0))
         assert lax.accepted and abs(lax.T_target_source[0, 3] - 2.0) > 1.0  # what the check prevents
+
+
+@pytest.mark.parametrize("offset", [2.0, 5.0])
+def test_the_looser_fitness_of_map_joins_still_refuses_a_canyon_slide(offset):
+    """Matches between two maps may have a fitness up to ``verify_max_fitness_join`` (head-on views, issue 14),
+    but the street-canyon check still applies to them: a featureless canyon seen 2 and 5 m apart (the Oxford
+    wrong loops slid 3.9 and 6.4 m) is refused as degenerate, and would have slid without the check."""
+    rng = np.random.default_rng(11)
+    base = SlamConfig()
+    join = base.model_copy(update={"verify_max_fitness": base.verify_max_fitness_join})
+    target = prepare_for_matching(_canyon(rng, 0.0, None), None, join)
+    source = prepare_for_matching(_canyon(rng, offset, None), None, join)
+    verdict = verify_loop(target, source, np.eye(4), join)
+    assert not verdict.accepted and verdict.reason.startswith("degenerate"), verdict.reason
+    lax = verify_loop(target, source, np.eye(4), join.model_copy(update={"verify_min_eigenvalue": 0.0}))
+    assert lax.accepted and abs(lax.T_target_source[0, 3] - offset) > 1.0
