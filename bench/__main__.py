@@ -26,7 +26,7 @@ BENCHMARKS: dict[str, list[str]] = {
     "slam": [],
     "scenegraph": [],
     "query": [],
-    "load": [],
+    "load": ["--seconds", "120"],  # the 10-minute run: python -m bench.load --seconds 600
 }
 # smaller sizes for a quick look (--quick): same code paths, minutes instead of tens of minutes
 QUICK: dict[str, list[str]] = {
