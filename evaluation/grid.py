@@ -143,6 +143,11 @@ def tables(grid: GridResult) -> str:
                                        r.report["intersections"][part])[key])
     t4 = [(f"{p} {k}", it(part, key)) for part, p in (("all", "all"), ("turned", "turned"), ("strict", "strict"))
           for key, k in (("precision", "P"), ("recall", "R"), ("f1", "F1"))]
+    dt = lambda key, part=None: (lambda r: (r.report["dynamic_tracks"].get(part) or {}).get(key) if part
+                                 else r.report["dynamic_tracks"].get(key))
+    t5 = [("tracks", dt("count")), ("following", dt("following_fraction")), ("false", dt("false")),
+          ("tracks/actor", dt("tracks_per_actor")), ("fragmented actors", dt("fragmented_actors")),
+          ("tracks/actor/agent", dt("tracks_per_actor", "per_agent")), ("state right", dt("state_accuracy"))]
     other = [("loops intra", lambda r: r.report["loop_closures"]["intra"]),
              ("loops inter", lambda r: r.report["loop_closures"]["inter"]),
              ("loops wrong", lambda r: r.report["loop_closures"]["wrong"]),
@@ -160,6 +165,12 @@ def tables(grid: GridResult) -> str:
            "an agent passed (within 15 m), turned = junctions where an agent turned by more than 45 degrees; strict = "
            "one to one, correct under 15 m, against all passed", "",
            *_rows(grid, t4[:3]), "", *_rows(grid, t4[3:6]), "", *_rows(grid, t4[6:]),
+           "", "**Dynamic tracks** - a track follows the real actor (moving actor or parked car) with the smallest median "
+           "ground-plane distance to its observations at their times, when under 3 m (ground-truth frame), else it is "
+           "false; following = fraction of tracks following an actor; tracks/actor = following tracks per actor "
+           "followed (per agent: per actor and agent); fragmented = actors followed by more than one track; state right "
+           "= parked/moving agrees with the actor's ground-truth motion over the track's span (parked under 8 m)", "",
+           *_rows(grid, t5[:4]), "", *_rows(grid, t5[4:]),
            "", "**Loop closures, maps and scene-graph events** (merge right: the merged nodes' observations belong to "
            "one ground-truth object; split right: the parts belong to different ones)", "",
            *_rows(grid, other[:4]), "", *_rows(grid, other[4:])]

@@ -4,7 +4,8 @@ Everything here is in the simulator's world frame; ``evaluation.report`` aligns 
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 
@@ -22,6 +23,43 @@ class GtObject:
 
 
 @dataclass(frozen=True)
+class GtActor:
+    """A road user of the simulator: a moving actor (sim.traffic.Actor) or a parked car (a static world object)."""
+    id: int  # the simulator's instance id
+    kind: str  # car | cyclist | pedestrian | parked_car
+    parked: bool  # stands still: ``where`` is the same at every time
+    where: Callable  # (N,) simulator times -> (N, 2) world ground-plane positions
+
+    def xy(self, t) -> np.ndarray:
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        return np.broadcast_to(np.asarray(self.where(t), dtype=float).reshape(-1, 2), (len(t), 2))
+
+
+@dataclass(frozen=True)
+class _OnPath:
+    actor: object  # sim.traffic.Actor
+
+    def __call__(self, t):
+        return self.actor.state(t)[0]  # the simulator's own position at time t (the one it renders)
+
+
+@dataclass(frozen=True)
+class _Standing:
+    xy: tuple
+
+    def __call__(self, t):
+        return np.broadcast_to(np.asarray(self.xy, dtype=float), (len(np.atleast_1d(t)), 2))
+
+
+def road_users(world) -> tuple[GtActor, ...]:
+    """The world's moving actors and parked cars."""
+    moving = tuple(GtActor(int(a.id), a.kind, False, _OnPath(a)) for a in world.actors)
+    parked = tuple(GtActor(int(o.id), o.kind, True, _Standing((float(o.center[0]), float(o.center[1]))))
+                   for o in world.objects if o.kind == "parked_car")
+    return moving + parked
+
+
+@dataclass(frozen=True)
 class GroundTruth:
     T_world_keyframe: dict  # (agent_id, seq) -> 4x4 world pose of the keyframe's LiDAR frame
     objects: tuple[GtObject, ...]  # static objects of the evaluated classes (the whole world)
@@ -29,6 +67,8 @@ class GroundTruth:
     seen_all: frozenset  # object ids observed by every agent
     junctions: np.ndarray  # (J, 2) every junction cluster of the world
     trajectories_xy: dict  # agent_id -> (N, 2) ground-truth positions along the whole drive (dense)
+    actors: tuple = ()  # GtActor: the moving actors and parked cars (dynamic tracks are scored against them)
+    keyframe_stamps: dict = field(default_factory=dict)  # (agent_id, seq) -> simulator (source) stamp
 
 
 def static_objects(world) -> tuple[GtObject, ...]:
@@ -111,4 +151,5 @@ def build_ground_truth(sim, keyframe_stamps: dict, agent_index: dict, seen_by_ag
         traj[a] = np.array([sim.gt_T_world_lidar(i, float(t))[:2, 3] for t in stamps])
     junctions = np.array([j.xy for j in sim.world.junctions], float).reshape(-1, 2)
     return GroundTruth(T, objects, frozenset(set().union(*sets)) if sets else frozenset(),
-                       frozenset(set.intersection(*sets)) if sets else frozenset(), junctions, traj)
+                       frozenset(set.intersection(*sets)) if sets else frozenset(), junctions, traj,
+                       road_users(sim.world), {k: float(t) for k, t in keyframe_stamps.items()})

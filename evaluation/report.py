@@ -8,6 +8,11 @@ the static objects and junctions of every map are brought into the largest map's
 alignment (ground truth as the bridge). The alignment is
 Umeyama in the ground plane (yaw and translation): both frames are gravity-aligned. With the maps joined
 this is one alignment for everything, as slam/evaluate.py does.
+
+Dynamic tracks go the other way: each track's observations (world positions from the keyframes' latest poses) are
+brought into the ground-truth frame through the inverse of their agent's map alignment, and their store stamps to
+simulator time through the agent's keyframe stamps (store minus simulator stamp, median over its keyframes); then
+``scenegraph.evaluate.dynamic_track_scores`` associates them with the simulator's moving actors and parked cars.
 """
 from __future__ import annotations
 
@@ -19,8 +24,9 @@ import numpy as np
 
 from evaluation.groundtruth import GroundTruth
 from scenegraph.boxes import GroundBox
-from scenegraph.config import EvalParams
-from scenegraph.evaluate import LabelledBox, intersection_scores, static_object_scores
+from scenegraph.config import EvalParams, TrackParams
+from scenegraph.evaluate import (TRACK_FOLLOW_M, LabelledBox, TrackScores, TrackToScore, dynamic_track_scores,
+                                 intersection_scores, static_object_scores)
 from slam.metrics import kitti_relative_error, umeyama_rigid
 
 WRONG_LOOP_M, WRONG_LOOP_DEG = 1.0, 3.0  # a loop edge this far from the ground-truth relative pose is wrong
@@ -40,6 +46,16 @@ class LoopEdge:
     T_target_source: np.ndarray
 
 
+@dataclass(frozen=True, eq=False)
+class TrackNode:
+    """A dynamic-layer node with its member observations."""
+    parked: bool  # the node's 'parked' attribute
+    agent: str  # the node's 'agent_id' attribute
+    stamps: np.ndarray  # (N,) store stamps of the member observations (ascending)
+    positions: np.ndarray  # (N, 3) estimate's world frame: the observation through its keyframe's latest pose
+    node_id: int | None = None
+
+
 @dataclass(frozen=True)
 class ReportInputs:
     T_world_keyframe: dict  # (agent_id, seq) -> estimated 4x4 pose
@@ -50,6 +66,8 @@ class ReportInputs:
     tracks: tuple[bool, ...]  # per dynamic track node: parked?
     events: dict  # kind -> count
     intersection_agents: tuple = ()  # per intersection: the agents whose turns it was found from (empty: unknown)
+    dynamic_tracks: tuple = ()  # TrackNode per dynamic track node (with its observations); empty: not read
+    keyframe_stamps: dict = field(default_factory=dict)  # (agent_id, seq) -> store stamp
 
 
 @dataclass(frozen=True)
@@ -99,6 +117,8 @@ class RunReport:
     alignment: str
     timing: dict = field(default_factory=dict)
     wrong_loops: tuple = ()  # (target (agent, seq), source (agent, seq), translation error m, rotation error deg)
+    track_scores: TrackScores | None = None  # None: no actors in the ground truth or no track observations read
+    tracks_unscored: int = 0  # tracks without observations or in a map with no alignment
 
     @property
     def maps_joined(self) -> bool:
@@ -124,12 +144,38 @@ class RunReport:
             "intersections": {**inter(self.intersections_all), "turned": inter(self.intersections_turned),
                               "strict": inter(self.intersections_strict),
                               "missed_turned_xy": [list(map(r, p)) for p in self.intersections_turned.missed_xy]},
-            "dynamic_tracks": {"count": self.tracks, "parked": self.parked, "moving": self.tracks - self.parked},
+            "dynamic_tracks": {"count": self.tracks, "parked": self.parked, "moving": self.tracks - self.parked,
+                               **_track_dict(self.track_scores, self.tracks_unscored, r)},
             "events": {k: int(self.events.get(k, 0)) for k in ("merge", "split", "retransform")}
             | {k: int(v) for k, v in sorted(self.events.items())},
             "alignment": self.alignment,
             "timing": {k: r(v) for k, v in self.timing.items()},
         }
+
+
+TRACK_MEANS = (f"a track follows the real actor (moving actor or parked car) with the smallest median ground-plane "
+               f"distance between its observations and the actor at the observation times, when under "
+               f"{TRACK_FOLLOW_M:g} m (ground-truth frame); else it is false. tracks_per_actor: following tracks per "
+               f"actor followed; per_agent: the same per (actor, agent); state: the track's parked/moving against the "
+               f"actor's ground-truth motion extent over the track's time span, parked under "
+               f"{TrackParams().parked_motion_m:g} m "
+               f"(state_confusion: ground truth -> track)")
+
+
+def _track_dict(s: TrackScores | None, unscored: int, r) -> dict:
+    if s is None:
+        return {"scored": 0, "unscored": unscored, "following": None, "false": None, "following_fraction": None,
+                "actors_followed": None, "tracks_per_actor": None, "fragmented_actors": None,
+                "per_agent": None, "state_accuracy": None, "state_confusion": None, "median_distance_m": None,
+                "actors_followed_by_kind": None, "means": TRACK_MEANS}
+    return {"scored": s.count, "unscored": unscored, "following": s.following, "false": s.count - s.following,
+            "following_fraction": r(s.following_fraction), "actors_followed": s.actors_followed,
+            "tracks_per_actor": r(s.tracks_per_actor), "fragmented_actors": s.fragmented_actors,
+            "per_agent": {"pairs": s.actor_agent_pairs, "tracks_per_actor": r(s.tracks_per_actor_agent),
+                          "fragmented": s.fragmented_pairs},
+            "state_accuracy": r(s.state_accuracy), "state_confusion": s.state_confusion,
+            "median_distance_m": r(s.median_distance_m), "actors_followed_by_kind": s.actors_followed_by_kind,
+            "means": TRACK_MEANS}
 
 
 # -- reading the store ---------------------------------------------------------------------------
@@ -160,14 +206,45 @@ def read_inputs(store) -> ReportInputs:
     road = store.nodes_as_of(layer="road")
     crossings = np.array([n.position[:2] for n in road if n.kind == "intersection"], float).reshape(-1, 2)
     crossing_agents = tuple(frozenset(n.attributes.get("agents") or ()) for n in road if n.kind == "intersection")
-    tracks = tuple(bool(n.attributes.get("parked")) for n in store.nodes_as_of(layer="dynamic"))
+    dynamic = store.nodes_as_of(layer="dynamic")
+    tracks = tuple(bool(n.attributes.get("parked")) for n in dynamic)
+    with store.read() as conn:
+        kf_stamps = {(r.agent_id, int(r.seq)): float(r.stamp)
+                     for r in conn.execute(sa.text("SELECT agent_id, seq, stamp FROM keyframes")).all()}
+        members = conn.execute(sa.text(
+            "SELECT m.node_id, o.agent_id, o.keyframe_seq, o.obs_stamp, o.x, o.y, o.z FROM graph_node_observations m "
+            "JOIN observations o ON o.obs_id = m.obs_id JOIN graph_nodes g ON g.node_id = m.node_id "
+            "WHERE m.valid_to IS NULL AND g.layer = 'dynamic' ORDER BY m.node_id, o.obs_id")).all()
+    dynamic_tracks = _track_nodes(dynamic, members, poses, kf_stamps)
     with store.read() as conn:  # the map layer's keyframe nodes follow every pose change: not scene events
         rows = conn.execute(sa.text(
             "SELECT e.kind, count(DISTINCT e.event_id) AS n FROM graph_events e JOIN graph_event_nodes en "
             "ON en.event_id = e.event_id JOIN graph_nodes g ON g.node_id = en.node_id WHERE g.layer <> 'map' "
             "GROUP BY e.kind")).all()
     events = {r.kind: int(r.n) for r in rows}
-    return ReportInputs(poses, map_of, edges, tuple(static), crossings, tracks, events, crossing_agents)
+    return ReportInputs(poses, map_of, edges, tuple(static), crossings, tracks, events, crossing_agents,
+                        dynamic_tracks, kf_stamps)
+
+
+def _track_nodes(nodes, members, poses: dict, kf_stamps: dict) -> tuple[TrackNode, ...]:
+    """Each dynamic node with its member observations placed in the world through their keyframes' latest poses
+    (an observation without a stamp takes its keyframe's; one whose keyframe has no pose is left out)."""
+    by_node: dict[int, list] = {}
+    for m in members:
+        T = poses.get((m.agent_id, int(m.keyframe_seq)))
+        if T is None:
+            continue
+        stamp = m.obs_stamp if m.obs_stamp is not None else kf_stamps.get((m.agent_id, int(m.keyframe_seq)))
+        if stamp is None:
+            continue
+        world = T[:3, :3] @ np.array([m.x, m.y, m.z], float) + T[:3, 3]
+        by_node.setdefault(int(m.node_id), []).append((float(stamp), *world))
+    out = []
+    for n in nodes:
+        rows = np.array(sorted(by_node.get(n.node_id, ())), float).reshape(-1, 4)
+        out.append(TrackNode(bool(n.attributes.get("parked")), str(n.attributes.get("agent_id", "")), rows[:, 0],
+                             rows[:, 1:], n.node_id))
+    return tuple(out)
 
 
 def _yaw(q) -> float:
@@ -287,6 +364,7 @@ def compute_report(inputs: ReportInputs, gt: GroundTruth, timing: dict | None = 
     P = np.asarray(inputs.intersections, float).reshape(-1, 2)
     crossing_agents = tuple(inputs.intersection_agents) or (frozenset(),) * len(P)
     P = np.array([(fix(a) @ np.array([x, y, 0.0, 1.0]))[:2] for (x, y), a in zip(P, crossing_agents)]).reshape(-1, 2)
+    track_scores, tracks_unscored = score_tracks(inputs, gt, T_of_map, map_of)
     return RunReport(
         agents, float(np.sqrt(np.mean(all_err))) if all_err else float("nan"), len(edges) - inter, inter, wrong, wrong_inter,
         len(set(map_of.values())), static_any, static_all,
@@ -297,7 +375,36 @@ def compute_report(inputs: ReportInputs, gt: GroundTruth, timing: dict | None = 
         f"ground truth moved into the estimate's frame: rigid Umeyama alignment in the ground plane (yaw + translation) "
         f"per map over its keyframe positions "
         f"({len(T_of_map)} map(s)); objects and junctions of the other maps moved into the largest map's frame "
-        f"through their map's alignment", dict(timing or {}), wrong_loops)
+        f"through their map's alignment; dynamic tracks moved into the ground truth's frame through the inverse of "
+        f"their agent's map alignment", dict(timing or {}), wrong_loops, track_scores, tracks_unscored)
+
+
+def score_tracks(inputs: ReportInputs, gt: GroundTruth, T_of_map: dict, map_of: dict) -> tuple[TrackScores | None, int]:
+    """(scores, tracks not scored). A track's observations go into the ground-truth frame through the inverse of its
+    agent's map alignment; its store stamps to simulator time through the agent's stamp offset (median of store minus
+    simulator stamp over the agent's keyframes; 0 when no keyframe stamps are known on both sides)."""
+    if not inputs.dynamic_tracks or not gt.actors:
+        return None, max(len(inputs.dynamic_tracks), len(inputs.tracks))
+    offsets = _time_offsets(inputs.keyframe_stamps, gt.keyframe_stamps)
+    scored, unscored = [], 0
+    for t in inputs.dynamic_tracks:
+        T = T_of_map.get(map_of.get(t.agent))
+        if T is None or len(t.stamps) == 0:
+            unscored += 1
+            continue
+        G = np.linalg.inv(T)
+        xy = (np.asarray(t.positions, float) @ G[:3, :3].T + G[:3, 3])[:, :2]
+        scored.append(TrackToScore(t.parked, t.agent, np.asarray(t.stamps, float) - offsets.get(t.agent, 0.0), xy))
+    return dynamic_track_scores(scored, gt.actors), unscored
+
+
+def _time_offsets(store_stamps: dict, sim_stamps: dict) -> dict:
+    """agent -> median(store stamp - simulator stamp) over its keyframes known on both sides."""
+    diffs: dict = {}
+    for k, t in store_stamps.items():
+        if k in sim_stamps:
+            diffs.setdefault(k[0], []).append(float(t) - float(sim_stamps[k]))
+    return {a: float(np.median(d)) for a, d in diffs.items()}
 
 
 def _map_of_members(agents, map_of: dict):

@@ -383,7 +383,8 @@ def _print_summary(doc: dict, out: Path, db_url: str, console) -> None:
         f"intersections: {it['count']} (all passed: P {it['precision']:.2f} R {it['recall']:.2f} F1 {it['f1']:.2f}; "
         f"turned: R {it['turned']['recall']:.2f} of {it['turned']['reference']}; strict 15 m one-to-one: "
         f"F1 {it['strict']['f1']:.2f})\n"
-        f"dynamic tracks: {dt['count']} ({dt['parked']} parked, {dt['moving']} moving); events: {ev['merge']} merges, "
+        f"dynamic tracks: {dt['count']} ({dt['parked']} parked, {dt['moving']} moving; {dt.get('following')} follow an actor, "
+        f"{dt.get('tracks_per_actor')} per actor, state right {dt.get('state_accuracy')}); events: {ev['merge']} merges, "
         f"{ev['split']} splits, {ev['retransform']} retransforms\n"
         f"{sum(s['keyframes'] for s in doc['agents'].values())} keyframes in {t['wall_s']:.0f} s; pictures: "
         + ", ".join(f"{k} {v}" for k, v in doc["files"].items()))

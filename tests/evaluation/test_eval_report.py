@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 from scipy.optimize import minimize
 
-from evaluation.groundtruth import GroundTruth, GtObject, turned_junctions
-from evaluation.report import (LoopEdge, ReportInputs, StaticNode, compute_report, judge_events, majority_instance, move_box,
-                               merge_is_right, split_is_right, umeyama_ground_plane)
+from evaluation.groundtruth import GroundTruth, GtActor, GtObject, turned_junctions
+from evaluation.report import (LoopEdge, ReportInputs, StaticNode, TrackNode, compute_report, judge_events,
+                               majority_instance, move_box, merge_is_right, read_inputs, split_is_right,
+                               umeyama_ground_plane)
 from graph_store.records import Box3
 from scenegraph.boxes import GroundBox
 
@@ -124,7 +125,9 @@ def test_intersections_paper_protocol(run):
     assert report.intersections_all.recall == pytest.approx(1.0)
     d = report.to_dict()
     assert d["intersections"]["missed_turned_xy"] == []
-    assert d["dynamic_tracks"] == {"count": 3, "parked": 1, "moving": 2}
+    assert {k: d["dynamic_tracks"][k] for k in ("count", "parked", "moving")} == {"count": 3, "parked": 1, "moving": 2}
+    assert d["dynamic_tracks"]["following"] is None  # no actors in this ground truth: tracks not scored
+    assert (d["dynamic_tracks"]["scored"], d["dynamic_tracks"]["unscored"]) == (0, 3)
     assert d["events"]["merge"] == 2 and d["events"]["retransform"] == 0
     assert {k: d["loop_closures"][k] for k in ("intra", "inter", "wrong", "wrong_inter")} == \
         {"intra": 1, "inter": 1, "wrong": 1, "wrong_inter": 0}  # the wrong edge is the intra-agent one
@@ -227,3 +230,152 @@ def test_judge_events_reads_members_around_the_event(store):
             g.set_members(parts[1], [o[5]])
         judged = judge_events(store, {o[1]: 10, o[2]: 10, o[3]: 10, o[4]: 11, o[5]: 12})
     assert judged == {"merge": (1, 2), "split": (1, 2)}
+
+
+# -- dynamic tracks (issue 14 item 5) -------------------------------------------------------------
+PARKED_XY = (20.0, 5.0)  # actor 7: a parked car
+OFFSET_S = 1000.0  # store stamps = simulator stamps + this
+
+
+def moving_xy(t):  # actor 8: a car at 10 m/s along y = -3 (x = 10 t)
+    t = np.asarray(t, float)
+    return np.column_stack([10.0 * t, np.full(len(t), -3.0)])
+
+
+ACTORS = (GtActor(7, "parked_car", True, lambda t: np.broadcast_to(PARKED_XY, (len(t), 2))),
+          GtActor(8, "car", False, moving_xy))
+
+
+def track(agent, parked, stamps, xy, T_est_gt=pose(300.0, -50.0, 0.7, z=2.0)):
+    """A track node from ground-truth positions (sim time): stored in the estimate's frame, at store stamps."""
+    xy = np.asarray(xy, float).reshape(-1, 2)
+    gt_xyz = np.column_stack([xy, np.full(len(xy), 0.5)])
+    return TrackNode(parked, agent, np.asarray(stamps, float) + OFFSET_S, gt_xyz @ T_est_gt[:3, :3].T + T_est_gt[:3, 3])
+
+
+def hand_tracks():
+    ring = [(0.4 * math.cos(a), 0.4 * math.sin(a)) for a in np.linspace(0, 2 * math.pi, 5, endpoint=False)]
+    t_b, t_c = np.arange(0.0, 2.01, 0.5), np.arange(3.0, 4.01, 0.25)
+    return (
+        track("a0", True, np.arange(5.0), [(PARKED_XY[0] + dx, PARKED_XY[1] + dy) for dx, dy in ring]),  # A: actor 7, 0.4 m
+        track("a0", False, t_b, moving_xy(t_b) + [0.0, 1.0]),  # B: actor 8, 1 m beside it, 20 m in 2 s: moving (right)
+        track("a0", True, t_c, moving_xy(t_c) + [0.5, 0.0]),  # C: a fragment of 8 (3-4 s: 10 m), called parked (wrong)
+        track("a1", True, np.arange(3.0), [(100.0, 100.0)] * 3),  # D: near no actor: false
+    )
+
+
+def with_tracks(run, tracks, stamps=True):
+    inputs, truth = run[:2]
+    sim_stamps = {k: 0.1 * k[1] for k in truth.T_world_keyframe}
+    inputs = dataclasses.replace(inputs, tracks=tuple(t.parked for t in tracks), dynamic_tracks=tuple(tracks),
+                                 keyframe_stamps={k: t + OFFSET_S for k, t in sim_stamps.items()} if stamps else {})
+    return inputs, dataclasses.replace(truth, actors=ACTORS, keyframe_stamps=sim_stamps if stamps else {})
+
+
+def test_dynamic_tracks_against_a_parked_and_a_moving_actor_by_hand_count(run):
+    report = compute_report(*with_tracks(run, hand_tracks()))
+    s = report.track_scores
+    assert s.followed == (7, 8, 8, None)
+    d = report.to_dict()["dynamic_tracks"]
+    assert (d["count"], d["parked"], d["moving"], d["scored"], d["unscored"]) == (4, 3, 1, 4, 0)
+    assert (d["following"], d["false"], d["following_fraction"]) == (3, 1, 0.75)  # A, B, C follow; D is false
+    assert (d["actors_followed"], d["tracks_per_actor"], d["fragmented_actors"]) == (2, 1.5, 1)  # 8 has B and C
+    assert d["per_agent"] == {"pairs": 2, "tracks_per_actor": 1.5, "fragmented": 1}  # (7, a0): A; (8, a0): B, C
+    # ground truth over each track's span: 7 stands (A parked: right); 8 moves 20 m (B moving: right) and 10 m (C
+    # parked: wrong)
+    assert d["state_confusion"] == {"parked": {"parked": 1, "moving": 0}, "moving": {"parked": 1, "moving": 1}}
+    assert d["state_accuracy"] == pytest.approx(2 / 3, abs=1e-4)
+    assert d["actors_followed_by_kind"] == {"car": 1, "parked_car": 1}
+    assert d["median_distance_m"] == pytest.approx(0.5, abs=0.1)  # medians 0.4, 1.0, 0.5 (alignment to noisy keyframes)
+
+
+def test_dynamic_tracks_fragmentation_per_agent_unplaced_and_time_offset(run):
+    e = track("a1", True, [1.0, 2.0, 3.0], [PARKED_XY] * 3)  # E: the parked car seen by the other agent too
+    f = track("zz", False, [0.0, 1.0], [PARKED_XY] * 2)  # F: an agent without keyframes: no map, not scored
+    d = compute_report(*with_tracks(run, hand_tracks() + (e, f))).to_dict()["dynamic_tracks"]
+    assert (d["count"], d["scored"], d["unscored"], d["following"], d["false"]) == (6, 5, 1, 4, 1)
+    assert (d["actors_followed"], d["tracks_per_actor"], d["fragmented_actors"]) == (2, 2.0, 2)  # 7: A, E; 8: B, C
+    # per agent, 7 is one track for a0 and one for a1: only (8, a0) is fragmented
+    assert d["per_agent"] == {"pairs": 3, "tracks_per_actor": pytest.approx(4 / 3, abs=1e-4), "fragmented": 1}
+    assert d["state_accuracy"] == 0.75
+    # without the keyframe stamps the store stamps are taken as simulator time: 8 is 10 km away, B and C are false
+    late = compute_report(*with_tracks(run, hand_tracks(), stamps=False)).track_scores
+    assert late.followed == (7, None, None, None)
+
+
+def test_dynamic_tracks_unscored_without_actors_or_observations(run):
+    inputs, truth = with_tracks(run, hand_tracks())
+    d = compute_report(inputs, dataclasses.replace(truth, actors=())).to_dict()["dynamic_tracks"]
+    assert d["count"] == 4 and d["following"] is None and d["unscored"] == 4
+    empty = dataclasses.replace(hand_tracks()[0], stamps=np.zeros(0), positions=np.zeros((0, 3)))
+    d = compute_report(*with_tracks(run, (empty,) + hand_tracks()[1:])).to_dict()["dynamic_tracks"]
+    assert (d["scored"], d["unscored"], d["following"]) == (3, 1, 2)
+
+
+def test_read_inputs_places_each_track_observation_through_its_keyframe_pose(store):
+    """The builder's track nodes read back with their members: world position = latest keyframe pose @ the
+    observation (keyframe frame), the observation's own stamp, the node's agent and state."""
+    import hashlib
+
+    from graph_store.records import AgentTransformRecord, DynamicObservationRecord, KeyframePoseRecord, \
+        KeyframeRecord, ObservationBatchRecord
+    from scenegraph.builder import SceneGraphBuilder
+
+    store.register_agent("a1")
+    scan = np.zeros((4, 4), dtype="<f4").tobytes()
+    poses = {("a1", s): pose(2.0 * s, 0.0, 0.3) for s in range(6)}
+    items = [KeyframeRecord("a1", s, 1.7e9 + s, np.eye(4), 4, scan, None, hashlib.sha256(f"k{s}".encode()).hexdigest())
+             for s in range(6)]
+    world = {s: (10.0, 4.0, 0.0) for s in range(6)}  # a parked car at (10, 4)
+    for s in range(6):
+        T = np.linalg.inv(poses[("a1", s)])
+        local = tuple(T[:3, :3] @ np.array(world[s]) + T[:3, 3])
+        obs = DynamicObservationRecord(1, "cam0", "car", 0.9, local, None, 1.7e9 + s + 0.05)
+        items.append(ObservationBatchRecord("a1", s, 0, (), (obs,), hashlib.sha256(f"b{s}".encode()).hexdigest()))
+    assert all(o.status.value == "stored" for o in store.write_ingest(items))
+    store.write_pose_revision("test", [AgentTransformRecord("a1", "map-a1", np.eye(4))],
+                              [KeyframePoseRecord(a, s, T) for (a, s), T in sorted(poses.items())])
+    SceneGraphBuilder(store).step()
+    inputs = read_inputs(store)
+    (t,) = inputs.dynamic_tracks
+    assert inputs.tracks == (True,) and t.parked and t.agent == "a1"
+    np.testing.assert_allclose(t.stamps, 1.7e9 + np.arange(6) + 0.05)
+    np.testing.assert_allclose(t.positions, [world[s] for s in range(6)], atol=1e-9)
+    assert inputs.keyframe_stamps[("a1", 3)] == 1.7e9 + 3
+
+
+def test_ground_truth_road_users_are_where_the_simulator_renders_them():
+    """GtActor positions against the ray caster's own vectorised actor table (sim.raycast.ActorTable, another
+    implementation of the same motion) and the parked cars' boxes."""
+    from datasets.spec import build_simulation
+    from evaluation.groundtruth import road_users
+
+    sim = build_simulation("sim:procedural?blocks=2&seed=14&agents=1&frames=20", cameras=0)
+    users = road_users(sim.world)
+    moving = [u for u in users if not u.parked]
+    parked = [u for u in users if u.parked]
+    assert len(moving) == len(sim.world.actors) > 0
+    assert {u.id for u in parked} == {o.id for o in sim.world.objects if o.kind == "parked_car"}
+    for t in (0.0, 3.7, 41.0):
+        xy, _ = sim.caster.actors.states(t)
+        np.testing.assert_allclose([u.xy([t])[0] for u in moving], xy, atol=1e-6)
+    car = next(o for o in sim.world.objects if o.kind == "parked_car")
+    got = next(u for u in parked if u.id == car.id).xy([0.0, 100.0])
+    np.testing.assert_allclose(got, [car.center[:2]] * 2)
+
+
+def test_dynamic_track_scores_are_the_same_across_chunks():
+    """More observations than one chunk (4000): the moving actor is evaluated at every track's own stamps."""
+    from scenegraph.evaluate import TrackToScore, _chunks, dynamic_track_scores
+
+    assert _chunks([3, 3, 3], 5) == [(0, 1), (1, 2), (2, 3)] and _chunks([1, 1, 5, 1], 3) == [(0, 2), (2, 3), (3, 4)]
+    assert _chunks([9], 3) == [(0, 1)] and _chunks([], 3) == []
+    rng = np.random.default_rng(3)
+    tracks = []
+    for k in range(1500):  # 3 observations each at random times: 4500 observations
+        t = np.sort(rng.uniform(0, 100, 3))
+        tracks.append(TrackToScore(False, "a", t, moving_xy(t) + [0.0, 0.5]) if k % 2 else
+                      TrackToScore(True, "a", t, np.array([PARKED_XY] * 3)))
+    s = dynamic_track_scores(tracks, ACTORS)
+    assert s.followed == tuple(8 if k % 2 else 7 for k in range(1500))
+    assert s.median_distance_m == pytest.approx(0.25)  # 0.5 for the moving ones, 0 for the parked ones
