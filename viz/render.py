@@ -104,7 +104,8 @@ def _titles(fig, scene: SceneData, head: str) -> None:
            else "no graph revision yet")
     pose = f"pose revision {scene.pose_revision}" if scene.pose_revision is not None else "no poses"
     fig.text(0.07, 0.955, f"{head} — {rev}, {pose}", fontsize=15 if len(head) < 60 else 12, weight="bold", ha="left")
-    fig.text(0.07, 0.925, f"{counts['static']} static objects · {counts['dynamic']} tracks ({counts['parked']} parked)"
+    candidates = f" (+{counts['candidates']} unconfirmed)" if counts.get("candidates") else ""
+    fig.text(0.07, 0.925, f"{counts['static']} static objects{candidates} · {counts['dynamic']} tracks ({counts['parked']} parked)"
                           f" · {counts['intersections']} intersections · {counts['roads']} roads · "
                           f"{len(scene.agents)} agents, {counts['keyframes']} keyframes · {counts['loops']} loop "
                           f"closures ({counts['inter_agent_loops']} inter-agent)"
@@ -169,13 +170,19 @@ def _draw_layers(ax, scene: SceneData, annotations: Annotations | None, colour_o
                               markeredgecolor="black", markeredgewidth=1.6,
                               label=f"intersection ({len(scene.intersections)})"))
 
-    # static objects by class
-    classes = sorted(set(scene.statics.classes))
+    # static objects by class: the believed ones; unconfirmed candidates (too little evidence yet) as faint dots
+    believed = scene.statics.believed
+    if (~believed).any():
+        xy = scene.statics.xy[~believed]
+        ax.scatter(xy[:, 0], xy[:, 1], s=6, color="#b0b0b0", linewidths=0, zorder=4)
+        handles.append(Line2D([], [], linestyle="none", marker="o", markersize=3, color="#b0b0b0",
+                              label=f"unconfirmed candidate ({int((~believed).sum())})"))
+    classes = sorted(set(np.array(scene.statics.classes, dtype=object)[believed]))
     others = [c for c in classes if c not in CLASS_STYLE]
     cls = np.array(scene.statics.classes, dtype=object)
     for name in classes:
         colour, marker = class_style(name, others)
-        sel = cls == name
+        sel = (cls == name) & believed
         xy = scene.statics.xy[sel]
         if small:
             _draw_boxes(ax, xy, scene.statics.size[sel], scene.statics.yaw[sel], colour)
@@ -299,7 +306,7 @@ def _subscene(scene: SceneData, agents: set, owner: dict) -> SceneData:
     st = scene.statics
     sel = keep_points(st)
     statics = replace(st, node_ids=st.node_ids[sel], xy=st.xy[sel], classes=tuple(np.array(st.classes, object)[sel]),
-                      size=st.size[sel], yaw=st.yaw[sel]) if len(st) else st
+                      size=st.size[sel], yaw=st.yaw[sel], confirmed=st.believed[sel]) if len(st) else st
     tr = scene.tracks
     tsel = np.array([a in agents for a in tr.agents], bool) if len(tr) else np.zeros(0, bool)
     tracks = replace(tr, node_ids=tr.node_ids[tsel], xy=tr.xy[tsel], classes=tuple(np.array(tr.classes, object)[tsel]),

@@ -45,9 +45,14 @@ class StaticObjects:
     classes: tuple[str, ...]
     size: np.ndarray  # (N, 3) box sides (zeros without a box)
     yaw: np.ndarray  # (N,) rad
+    confirmed: np.ndarray | None = None  # (N,) bool: believed by the fusion (None: every one, older stores)
 
     def __len__(self) -> int:
         return len(self.node_ids)
+
+    @property
+    def believed(self) -> np.ndarray:
+        return np.ones(len(self), bool) if self.confirmed is None else np.asarray(self.confirmed, bool)
 
 
 @dataclass(frozen=True)
@@ -105,7 +110,8 @@ class SceneData:
     node_positions: dict[int, tuple[float, float]] = field(default_factory=dict)
 
     def counts(self) -> dict[str, int]:
-        return {"intersections": len(self.intersections), "roads": len(self.roads), "static": len(self.statics),
+        return {"intersections": len(self.intersections), "roads": len(self.roads), "static": int(self.statics.believed.sum()),
+                "candidates": int((~self.statics.believed).sum()),
                 "dynamic": len(self.tracks), "parked": int(self.tracks.parked.sum()), "map": len(self.map_keyframes),
                 "other": len(self.other), "keyframes": sum(len(a.seqs) for a in self.agents),
                 "loops": len(self.loops), "inter_agent_loops": sum(lp.inter_agent for lp in self.loops)}
@@ -215,7 +221,8 @@ def _statics(nodes: list[NodeVersion]) -> StaticObjects:
     return StaticObjects(np.array([n.node_id for n in nodes], dtype=np.int64),
                          np.array([n.position[:2] for n in nodes], dtype=np.float64).reshape(-1, 2),
                          tuple(n.kind for n in nodes), np.array(size, dtype=np.float64).reshape(-1, 3),
-                         np.array(yaw, dtype=np.float64))
+                         np.array(yaw, dtype=np.float64),
+                         np.array([n.attributes.get("confirmed", True) is not False for n in nodes], dtype=bool))
 
 
 def _tracks(nodes: list[NodeVersion]) -> Tracks:
