@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import time
 from collections import OrderedDict
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable
 
 import numpy as np
@@ -85,6 +85,8 @@ class SlamEngine:
         # matches between maps are confirmed along the sequence, which allows the looser fitness of head-on views
         self._join_config = config.model_copy(update={"verify_max_fitness": config.verify_max_fitness_join}) \
             if config.join_confirmations > 0 else config
+        # joins verified but not yet confirmed: the keyframes that confirm them may still be on their way
+        self._pending_joins: list[_PendingJoin] = []
 
     # -- public ----------------------------------------------------------------------------
     def add_keyframe(self, agent_id: str, seq: int, arrival: int, T_odom_keyframe: np.ndarray, desc: np.ndarray,
@@ -219,6 +221,9 @@ class SlamEngine:
         found = self.index.query(desc, cfg.sc_candidates, excluded)
         self.index.add(key, desc)
         self.timings.scancontext += time.perf_counter() - t0
+        confirmed = self._retry_pending_joins(agent_id, key, arrival)
+        if confirmed:
+            return confirmed
         if agent.travel - agent.last_loop_travel < cfg.loop_min_spacing:
             return []
         for cand in found:
@@ -237,6 +242,8 @@ class SlamEngine:
                     confirmations = self._confirm_join(arrival, cand.key, key, edge.T_target_source) if joining else []
                     if confirmations is not None:
                         return [edge, *confirmations]
+                    self._pending_joins = [*self._pending_joins[-(MAX_PENDING_JOINS - 1):],
+                                           _PendingJoin(edge, cand.key, key, agent.travel + cfg.join_pending_m)]
                 break  # one candidate per keyframe and kind bounds the worker's cost
         return self._proximity(agent_id, key, arrival, scan)
 
@@ -284,55 +291,115 @@ class SlamEngine:
         return LoopEdge(arrival, ta, ts, sa, ss, verdict.T_target_source, kind, sc_distance, verdict.fitness,
                         verdict.inlier_ratio)
 
-    def _confirm_join(self, arrival: int, target: int, source: int, T_target_source: np.ndarray) -> list[LoopEdge] | None:
-        """Sequence consistency of a loop that would join two maps: the query agent's earlier keyframes
-        (``join_confirmations`` of them, ``join_confirm_spacing`` apart) must also verify against the target
-        map at the transform this loop implies. Returns their loop edges, applied after the joining one (kind
-        "proximity": each pairs a keyframe with the target-map keyframe nearest its predicted pose), or None
+    def _retry_pending_joins(self, agent_id: str, key: int, arrival: int) -> list[LoopEdge]:
+        """A join that waited for confirmation is tried again as the query agent's next keyframes arrive (the
+        sequence after the candidate), until it drove ``join_pending_m`` further.
+        Applied edges carry this arrival, so a restart replays them where they were applied."""
+        for pending in list(self._pending_joins):
+            (target_agent, _), (source_agent, _) = self.nodes[pending.target], self.nodes[pending.source]
+            if (self.maps.map_of(target_agent) == self.maps.map_of(source_agent)
+                    or self.agents[source_agent].travel > pending.expires_travel):
+                self._pending_joins.remove(pending)
+                continue
+            if agent_id != source_agent:
+                continue
+            edges = self._confirm_join(arrival, pending.target, pending.source, pending.edge.T_target_source,
+                                       upto=key + 1, either_side=True)
+            if edges is not None:
+                self._pending_joins.remove(pending)
+                return [replace(pending.edge, query_arrival=arrival), *edges]
+        return []
+
+    def _confirm_join(self, arrival: int, target: int, source: int, T_target_source: np.ndarray,
+                      upto: int | None = None, either_side: bool = False) -> list[LoopEdge] | None:
+        """Sequence consistency of a loop that would join two maps: ``join_confirmations`` more keyframes
+        (``join_confirm_spacing`` apart) must also verify across the two maps at the transform this loop implies.
+        Candidates: the query agent's earlier keyframes against the target map, and the target agent's keyframes
+        on either side of the target against the query's map (where the agents part at a junction, one turned
+        and the other drove on, only one side has a counterpart). Returns their loop edges, applied after the joining one (kind
+        "proximity": each pairs a keyframe with the other map's keyframe nearest its predicted pose), or None
         when the join is not confirmed. A wrong place that happens to align (a repetitive street, a view
         matched the wrong way round) does not line up along the sequence; loops within a map are checked by
         the optimiser's robust kernel instead. Stateless, so a replay rebuilds the same graph."""
         cfg = self._join_config
-        agent_id = self.nodes[source][0]
-        map_t, map_s = self.maps.map_of(self.nodes[target][0]), self.maps.map_of(agent_id)
+        agent_id, target_agent = self.nodes[source][0], self.nodes[target][0]
+        map_t, map_s = self.maps.map_of(target_agent), self.maps.map_of(agent_id)
         if cfg.join_confirmations <= 0 or map_t == map_s:
             return []
-        chosen, last = [], self.travel[source]
-        for k in reversed(self.agents[agent_id].keys[:-1]):
-            if last - self.travel[k] >= cfg.join_confirm_spacing:
-                chosen.append(k)
-                last = self.travel[k]
-                if len(chosen) == cfg.join_confirmations:
-                    break
-        if len(chosen) < cfg.join_confirmations:
-            return None
         D = self.graph.pose(target) @ T_target_source @ np.linalg.inv(self.graph.pose(source))  # source map -> target map
-        members = [self.agents[a].index for a in self.maps.agents_in(map_t)]
-        in_target = np.flatnonzero(np.isin(self._node_agent.view[:source], members))
+        D_inv = np.linalg.inv(D)
+        upto = source if upto is None else upto  # nodes that exist when the join is (re)tried
+        # a retry looks only forward along the query agent (the sequence that came after the candidate): more
+        # chances over both agents' neighbourhoods would let a wrong alignment of a symmetric street confirm
+        query_side = (self._spaced(agent_id, source, backwards_only=True, n=2 * cfg.join_confirmations)
+                      if not either_side else self._after(agent_id, source, n=2 * cfg.join_confirmations))
+        pairs = [(self._nearest_in(map_t, D @ self.graph.pose(k), upto), k) for k in query_side]
+        if not either_side:
+            pairs += [(n, self._nearest_in(map_s, D_inv @ self.graph.pose(n), upto))
+                      for n in self._spaced(target_agent, target, backwards_only=False, n=2 * cfg.join_confirmations)]
+        pairs = list(dict.fromkeys((t, s) for t, s in pairs if t is not None and s is not None and (t, s) != (target, source)))
         t0 = time.perf_counter()
-        edges = []
         try:
-            for k in chosen:
-                predicted = D @ self.graph.pose(k)
-                dist = np.linalg.norm(self._positions[in_target] - predicted[:3, 3][None], axis=1)
-                if len(dist) == 0 or dist.min() > cfg.join_confirm_max_dist:
-                    return None
-                near = int(in_target[int(dist.argmin())])
-                T_init = np.linalg.inv(self.graph.pose(near)) @ predicted
-                self.verifications += 1
-                verdict = verify_loop(self._scan(near), self._scan(k), T_init, cfg)
-                if not verdict.accepted:
-                    return None
-                E = np.linalg.inv(T_init) @ verdict.T_target_source
-                angle = np.degrees(np.arccos(np.clip((np.trace(E[:3, :3]) - 1) / 2, -1, 1)))
-                if np.linalg.norm(E[:3, 3]) > cfg.join_confirm_t or angle > cfg.join_confirm_r:
-                    return None
-                (ta, ts), (sa, ss) = self.nodes[near], self.nodes[k]
-                edges.append(LoopEdge(arrival, ta, ts, sa, ss, verdict.T_target_source, "proximity", float("nan"),
-                                      verdict.fitness, verdict.inlier_ratio))
-            return edges
+            return self._confirm_pairs(arrival, pairs, D, cfg.join_confirmations)
         finally:
             self.timings.verification += time.perf_counter() - t0
+
+    def _spaced(self, agent_id: str, key: int, backwards_only: bool, n: int) -> list[int]:
+        """Up to ``n`` keyframes of one agent nearest ``key`` in travel, each ``join_confirm_spacing`` from ``key``
+        and from one another: only earlier ones, or on either side."""
+        cfg = self._join_config
+        keys = [k for k in self.agents[agent_id].keys if k != key and (k < key or not backwards_only)]
+        keys.sort(key=lambda k: abs(self.travel[k] - self.travel[key]))
+        chosen: list[int] = []
+        for k in keys:
+            if all(abs(self.travel[k] - self.travel[c]) >= cfg.join_confirm_spacing for c in (key, *chosen)):
+                chosen.append(k)
+                if len(chosen) == n:
+                    break
+        return chosen
+
+    def _after(self, agent_id: str, key: int, n: int) -> list[int]:
+        """Up to ``n`` later keyframes of one agent, each ``join_confirm_spacing`` of travel beyond the last."""
+        chosen, last = [], self.travel[key]
+        for k in self.agents[agent_id].keys:
+            if k > key and self.travel[k] - last >= self._join_config.join_confirm_spacing:
+                chosen.append(k)
+                last = self.travel[k]
+                if len(chosen) == n:
+                    break
+        return chosen
+
+    def _nearest_in(self, map_id: str, predicted: np.ndarray, before: int) -> int | None:
+        """The keyframe of ``map_id`` (among the first ``before`` nodes) nearest a predicted pose, if close enough."""
+        members = [self.agents[a].index for a in self.maps.agents_in(map_id)]
+        candidates = np.flatnonzero(np.isin(self._node_agent.view[:before], members))
+        if len(candidates) == 0:
+            return None
+        dist = np.linalg.norm(self._positions[candidates] - predicted[:3, 3][None], axis=1)
+        return None if dist.min() > self._join_config.join_confirm_max_dist else int(candidates[int(dist.argmin())])
+
+    def _confirm_pairs(self, arrival: int, pairs: list, D: np.ndarray, needed: int) -> list[LoopEdge] | None:
+        """Verify (target-map node, source-map node) pairs from the transform D implies until ``needed`` agree.
+        A pair that verifies somewhere else refuses the join (evidence against it); one that does not verify at
+        all (occlusion, a view the other way round) only fails to confirm."""
+        cfg = self._join_config
+        edges: list[LoopEdge] = []
+        for t, s in pairs:
+            if len(edges) == needed:
+                break
+            T_init = np.linalg.inv(self.graph.pose(t)) @ D @ self.graph.pose(s)
+            self.verifications += 1
+            verdict = verify_loop(self._scan(t), self._scan(s), T_init, cfg)
+            if not verdict.accepted:
+                continue
+            E = np.linalg.inv(T_init) @ verdict.T_target_source
+            angle = np.degrees(np.arccos(np.clip((np.trace(E[:3, :3]) - 1) / 2, -1, 1)))
+            if np.linalg.norm(E[:3, 3]) > cfg.join_confirm_t or angle > cfg.join_confirm_r:
+                return None
+            (ta, ts), (sa, ss) = self.nodes[t], self.nodes[s]
+            edges.append(LoopEdge(arrival, ta, ts, sa, ss, verdict.T_target_source, "proximity", float("nan"),
+                                  verdict.fitness, verdict.inlier_ratio))
+        return edges if len(edges) == needed else None
 
     # -- scans -------------------------------------------------------------------------------
     def _cache_scan(self, key: int, scan: PreparedScan) -> None:
@@ -377,6 +444,17 @@ class _Column:
     @property
     def view(self) -> np.ndarray:
         return self._data[: self._n]
+
+
+MAX_PENDING_JOINS = 4  # each retry costs verifications; the newest candidates are kept
+
+
+@dataclass
+class _PendingJoin:
+    edge: LoopEdge  # verified, waiting for its confirmations
+    target: int
+    source: int
+    expires_travel: float  # the query agent's travel after which it is dropped
 
 
 def _with_joined(edge: LoopEdge, joined: bool) -> LoopEdge:
