@@ -26,15 +26,13 @@ import sys
 import tempfile
 import threading
 import time
-import uuid
 from pathlib import Path
 
 import numpy as np
 
+from bench.ingest import PG_ADMIN, postgres_url  # one way to make and drop a benchmark database
 from graph_store.migrate import upgrade_to_head
 from urbansg.procs import free_port, wait_healthy
-
-PG_ADMIN = "postgresql://postgres@127.0.0.1:5432/postgres"
 
 
 def agent_process(address: str, agent: str, token: str, seconds: float, n_points: int, rate: float, start_at: float,
@@ -147,20 +145,6 @@ def run_case(db_url: str, agents: int, seconds: float, n_points: int, rate: floa
             "rss_start_mib": rss[0] / 2**20, "rss_max_mib": max(rss) / 2**20, "rss_end_mib": rss[-1] / 2**20,
             "store_mib": store_size_bytes(db_url) / 2**20, "server_exit": exit_code,
             "load_average_start": load_start, "load_average_end": load_end}
-
-
-def postgres_url() -> tuple[str, callable]:
-    import psycopg
-
-    name = f"urbansg_bench_{uuid.uuid4().hex[:8]}"
-    admin = psycopg.connect(PG_ADMIN, autocommit=True)
-    admin.execute(f'CREATE DATABASE "{name}"')
-
-    def drop():
-        admin.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
-        admin.close()
-
-    return PG_ADMIN.rsplit("/", 1)[0] + f"/{name}", drop
 
 
 def main(argv=None) -> list[dict]:
