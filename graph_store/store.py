@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import threading
 import time
 from collections.abc import Iterable, Sequence
@@ -79,8 +80,19 @@ class Store:
     @contextmanager
     def write(self):
         """One write transaction (serialised within the process)."""
-        with self._write_lock, self.engine.begin() as conn:
-            yield conn
+        with self._write_lock:
+            self._refuse_read_only_file_system()
+            with self.engine.begin() as conn:
+                yield conn
+
+    def _refuse_read_only_file_system(self) -> None:
+        """DuckDB 1.5 aborts the whole process when a failed commit cannot truncate its WAL on a read-only file
+        system (std::terminate from a destructor: nothing to catch). Looking first (one statvfs) keeps writes away
+        from such a file system; a resend succeeds once it is writable again."""
+        path = duckdb_path(self.url) if self.dialect == "duckdb" else None
+        if path is not None and os.statvfs(os.path.dirname(os.path.abspath(path))).f_flag & os.ST_RDONLY:
+            raise StoreError(f"the file system of {path} is read-only: nothing can be written until it is "
+                             "writable again (resend then)")
 
     @contextmanager
     def read(self):
