@@ -32,7 +32,7 @@ import numpy as np
 
 from bench.ingest import PG_ADMIN, postgres_url  # one way to make and drop a benchmark database
 from graph_store.migrate import upgrade_to_head
-from urbansg.procs import free_port, wait_healthy
+from urbansg.procs import free_port, rss_bytes, wait_healthy
 
 
 def agent_process(address: str, agent: str, token: str, seconds: float, n_points: int, rate: float, start_at: float,
@@ -58,16 +58,6 @@ def agent_process(address: str, agent: str, token: str, seconds: float, n_points
         results.put({"agent": agent, "sent": seq, "acked": client.stats.acked, "rejected": len(client.stats.rejected),
                      "flushed": flushed, "elapsed_s": elapsed,
                      "latencies_s": np.asarray(client.stats.ack_latencies_s, dtype=np.float32)})
-
-
-def rss_bytes(pid: int) -> int | None:
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) * 1024
-    except (FileNotFoundError, ProcessLookupError):
-        return None
-    return None
 
 
 class RssSampler(threading.Thread):

@@ -69,10 +69,6 @@ class CallClass:
             if self._by_principal[principal] <= 0:
                 del self._by_principal[principal]
 
-    @property
-    def in_use(self) -> int:
-        return self._total
-
 
 def call_classes(limits: IngestSettings) -> dict[str, CallClass]:
     return {

@@ -68,10 +68,6 @@ def mutated(draw, seed: bytes) -> bytes:
     return bytes(data)
 
 
-def _status(error: grpc.RpcError) -> grpc.StatusCode:
-    return error.code()
-
-
 @pytest.fixture
 def fuzz_server(start_server):
     srv, address = start_server()
@@ -106,7 +102,7 @@ def test_mutated_messages_get_deliberate_statuses(fuzz_server, method):
                 call(payload, timeout=10)
             codes[grpc.StatusCode.OK] += 1
         except grpc.RpcError as error:
-            codes[_status(error)] += 1
+            codes[error.code()] += 1
 
     send()
     assert sum(codes.values()) == MUTATIONS_PER_UNARY_CALL
