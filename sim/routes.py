@@ -133,7 +133,8 @@ def meeting_routes(graph: nx.Graph, n_agents: int, rng: np.random.Generator, dri
     """Routes that start apart and meet later (as separate sessions of one city do): agent 0 drives ``length``
     metres through a hub (the node with most ``hotspots`` - e.g. mapped objects - within 60 m); agent i > 0
     starts later, ``meet_after_m`` metres away on a side street no other agent uses, and joins agent 0's route at
-    a node agent 0 has already passed, then follows it. Its maps can then only join once it reaches that route."""
+    a node agent 0 has already passed (starting as much later as that needs), then follows it. Its maps can then
+    only join once it reaches that route."""
     giant = graph.subgraph(max(nx.connected_components(graph), key=len)).copy()
     nodes = list(giant.nodes)
     xy = np.array([giant.nodes[n]["xy"] for n in nodes])
@@ -200,13 +201,14 @@ def _meeting_routes_at(g: nx.Graph, hub, n_agents, rng, drive_side, length, spee
                 continue
             side = g.subgraph([n for n in g.nodes if n not in used or n == m])
             d_side = nx.single_source_dijkstra_path_length(side, m, weight="length", cutoff=meet_after_m[1])
-            starts = [n for n, d in d_side.items() if d >= meet_after_m[0]
-                      # agent 0 is there first, judged at full speed for both (a heuristic: both slow for
-                      # corners; agent i arriving first would only drive ahead of agent 0 on the shared route)
-                      and s_base[j] / speed < t_start + d / speed]
+            starts = [n for n, d in d_side.items() if d >= meet_after_m[0]]
             if not starts:
                 continue
             c = starts[int(rng.integers(len(starts)))]
+            # agent 0 is there first, judged at full speed for both (a heuristic: both slow for corners; agent i
+            # arriving first would only drive ahead of agent 0 on the shared route): on a long route the meeting
+            # junction lies far along it, so agent i starts as much later as that needs
+            t_start = max(t_start, (s_base[j] - d_side[c]) / speed + stagger_s)
             approach = nx.shortest_path(side, c, m, weight="length")
             path = approach + base[j + 1:]
             if len(set(path)) == len(path) and _arc_lengths(g, path)[-1] >= length:

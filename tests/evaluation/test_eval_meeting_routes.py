@@ -10,16 +10,18 @@ from sim.routes import meeting_routes
 from sim.world import build_world
 
 
-@pytest.mark.parametrize("seed", [3, 14])
-def test_later_agents_start_elsewhere_and_meet_agent0_after_it_passed(seed):
-    world = build_world(procedural_layout(seed, blocks=(4, 4)), seed=seed)
-    length, speed = 200.0, 8.0
+@pytest.mark.parametrize("seed, blocks, length", [(3, 4, 200.0), (14, 4, 200.0), (14, 7, 980.0)])
+def test_later_agents_start_elsewhere_and_meet_agent0_after_it_passed(seed, blocks, length):
+    """The 980 m case is ``--frames 1200`` at 8 m/s: the meeting junction is far along agent 0's route, so the
+    later agents must start later than the stagger (they were refused before: no hub admitted meeting routes)."""
+    world = build_world(procedural_layout(seed, blocks=(blocks, blocks)), seed=seed)
+    speed = 8.0
     routes = meeting_routes(world.graph, 3, np.random.default_rng([seed, 7]), "right", length, speed=speed,
                             stagger_s=3.0, hotspots=np.array([o.center[:2] for o in world.objects if o.kind == "tree"]))
     t = np.arange(0.0, length / speed, 0.1)
     xy = [np.array([r.T_world_vehicle(r.t_start + ti)[:2, 3] for ti in t]) for r in routes]
     for i, r in enumerate(routes):
-        assert r.lane.length >= length and r.t_start == pytest.approx(3.0 * i)
+        assert r.lane.length >= length and r.t_start >= 3.0 * i - 1e-9
         if i == 0:
             continue
         d = np.linalg.norm(xy[i][:, None] - xy[0][None], axis=2)  # (frame of agent i, frame of agent 0)
