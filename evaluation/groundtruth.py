@@ -77,6 +77,17 @@ def static_objects(world) -> tuple[GtObject, ...]:
                  for o in world.objects if o.kind in SIM_KIND_TO_CLASS)
 
 
+JUDGED_KINDS = ("tree", "traffic_sign", "traffic_light", "pole")  # street furniture a merge/split is judged on
+
+
+def furniture(world) -> tuple[GtObject, ...]:
+    """Every static object a fused node can be made of (the evaluated classes and poles, which are fused and
+    voted but not scored), for judging merges and splits: a merge of two views of one pole is right."""
+    return tuple(GtObject(int(o.id), o.kind, GroundBox(tuple(map(float, o.center)), tuple(map(float, o.size)),
+                                                       float(o.yaw)))
+                 for o in world.objects if o.kind in JUDGED_KINDS)
+
+
 def visible_objects(caster, objects, sensor_xyz: np.ndarray, max_range_m: float = 30.0) -> set[int]:
     """Objects in range of a sensor position whose centre (or top) a ray reaches unobstructed.
 

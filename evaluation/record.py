@@ -99,11 +99,11 @@ def record(spec: str, n_agents: int, frames: int, settings=(False, True), progre
     from agent.pipeline import AgentPipeline
     from agent.runner import frames_from
     from datasets.spec import open_agents
-    from evaluation.groundtruth import static_objects
+    from evaluation.groundtruth import furniture
 
     sources = open_agents(spec, agents=n_agents, frames=frames)
     sim = sources[0].sim if hasattr(sources[0], "sim") else None
-    object_ids = {o.id for o in static_objects(sim.world)} if sim is not None else set()
+    object_ids = {o.id for o in furniture(sim.world)} if sim is not None else set()
     offset = time.time() - NOMINAL_OFFSET_AGE_S
     out = {s: Recording(spec, s, offset, {}) for s in settings}
     for i, source in enumerate(sources[:n_agents]):

@@ -452,3 +452,38 @@ def judge_events(store, instance_of_obs: dict) -> dict:
         out[e.kind][0] += right
         out[e.kind][1] += 1
     return {k: tuple(v) for k, v in out.items()}
+
+
+def instances_from_points(points_of_obs: dict, keyframe_of_obs: dict, T_world_keyframe: dict, objects,
+                          margin_m: float = 0.3, min_share: float = 0.5) -> dict:
+    """GT instance of each static observation from geometry alone (where the agents' labels are not at hand,
+    as in the demo): its points (keyframe frame) through the keyframe's ground-truth pose, and the GT object whose
+    box (grown by ``margin_m``) holds the most of them, if that is at least ``min_share``; else None (a false
+    positive). ``points_of_obs``: obs_id -> (N, 3); ``keyframe_of_obs``: obs_id -> (agent, seq); ``objects``:
+    GtObject (``evaluation.groundtruth.furniture``)."""
+    from scipy.spatial import cKDTree
+
+    objects = list(objects)
+    if not objects:
+        return {o: None for o in points_of_obs}
+    centres = np.array([ob.box.center[:2] for ob in objects])
+    reach = max(math.hypot(ob.box.size[0], ob.box.size[1]) / 2 for ob in objects) + margin_m
+    tree = cKDTree(centres)
+    out = {}
+    for obs_id, pts in points_of_obs.items():
+        T = T_world_keyframe.get(keyframe_of_obs.get(obs_id))
+        if T is None or len(pts) == 0:
+            out[obs_id] = None
+            continue
+        world = np.asarray(pts, float)[:, :3] @ T[:3, :3].T + T[:3, 3]
+        best, best_n = None, 0
+        for i in tree.query_ball_point(world[:, :2].mean(axis=0), reach + float(np.ptp(world[:, :2], axis=0).max())):
+            b = objects[i].box
+            c, s = math.cos(-b.yaw), math.sin(-b.yaw)
+            d = world - np.asarray(b.center)
+            local = np.column_stack([c * d[:, 0] - s * d[:, 1], s * d[:, 0] + c * d[:, 1], d[:, 2]])
+            n = int(np.all(np.abs(local) <= np.asarray(b.size) / 2 + margin_m, axis=1).sum())
+            if n > best_n or (n == best_n and best is not None and objects[i].id < best):
+                best, best_n = objects[i].id, n
+        out[obs_id] = best if best_n >= min_share * len(world) else None
+    return out

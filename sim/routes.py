@@ -14,6 +14,7 @@ from scipy.spatial.transform import Rotation, Slerp
 from datasets.tum import Trajectory
 from sim.geometry import Polyline, pose_2d
 from sim.traffic import lane_offset
+from urbansg.errors import ValidationError
 
 
 def _cost(a, b, d) -> float:
@@ -161,7 +162,8 @@ def meeting_routes(graph: nx.Graph, n_agents: int, rng: np.random.Generator, dri
         if n_tried >= 12:
             break
     if best is None:
-        raise ValueError("no hub of the road graph admits meeting routes; use overlapping_routes")
+        raise ValidationError("frames", f"no hub of this road graph admits meeting routes of {length:.0f} m; "
+                                        "ask for fewer frames or routes=hub")
     return best[1]
 
 

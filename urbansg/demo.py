@@ -289,6 +289,7 @@ def _evaluate(db_url: str, sim, agent_ids, time_offset: float, out: Path, config
         wall = stream_s
         report = compute_report(inputs, gt, {"wall_s": wall, "keyframes_per_s": n / wall if wall else 0.0,
                                              "slam_wait_s": settled.get("slam_wait_s", float("nan"))})
+        judged = _judge_events(store, gt, sim)
         traj_dir = out / "trajectories"
         export_trajectories(store, traj_dir)
         loop_pairs = _loop_pairs(store)
@@ -303,11 +304,32 @@ def _evaluate(db_url: str, sim, agent_ids, time_offset: float, out: Path, config
     doc = report.to_dict()
     doc["run"] = {"dataset": spec, "seed": config.seed, "agents": len(agent_ids), "frames_per_agent": config.frames,
                   "time_offset_s": time_offset, "store": db_url, **settled, "builder_steps_after_stop": builder_steps}
+    doc["events_judged"] = judged
     doc["scenario"] = _scenario(sim, config)
     doc["loop_pairs"] = loop_pairs
     doc["files"] = _pictures(db_url, out)
     (out / "report.json").write_text(json.dumps(doc, indent=1))
     return doc
+
+
+def _judge_events(store, gt, sim) -> dict:
+    """Merges and splits judged against ground truth: {'merge': [right, total], 'split': [right, total]}; each
+    static observation's GT object is found from its points (evaluation.report.instances_from_points)."""
+    from evaluation.groundtruth import furniture
+    from evaluation.report import instances_from_points, judge_events
+    from graph_store import scene_inputs
+
+    with store.read() as conn:
+        rows = scene_inputs.observations_after(conn, 0, kind="static")
+        points = scene_inputs.static_points(conn, [r.obs_id for r in rows])
+    instance_of = instances_from_points(points, {r.obs_id: r.keyframe for r in rows}, gt.T_world_keyframe,
+                                        furniture(sim.world))
+    return {k: list(v) for k, v in judge_events(store, instance_of).items()}
+
+
+def _judged(doc: dict, kind: str) -> str:
+    right, total = doc.get("events_judged", {}).get(kind, (0, 0))
+    return f"{right}/{total}"
 
 
 def _loop_pairs(store) -> dict:
@@ -385,7 +407,8 @@ def _print_summary(doc: dict, out: Path, db_url: str, console) -> None:
         f"F1 {it['strict']['f1']:.2f})\n"
         f"dynamic tracks: {dt['count']} ({dt['parked']} parked, {dt['moving']} moving; {dt.get('following')} follow an actor, "
         f"{dt.get('tracks_per_actor')} per actor, state right {dt.get('state_accuracy')}); events: {ev['merge']} merges, "
-        f"{ev['split']} splits, {ev['retransform']} retransforms\n"
+        f"{ev['split']} splits ({_judged(doc, 'merge')} merges and {_judged(doc, 'split')} splits judged right), "
+        f"{ev['retransform']} retransforms\n"
         f"{sum(s['keyframes'] for s in doc['agents'].values())} keyframes in {t['wall_s']:.0f} s; pictures: "
         + ", ".join(f"{k} {v}" for k, v in doc["files"].items()))
     sc = doc.get("scenario", {})

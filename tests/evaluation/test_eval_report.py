@@ -379,3 +379,26 @@ def test_dynamic_track_scores_are_the_same_across_chunks():
     s = dynamic_track_scores(tracks, ACTORS)
     assert s.followed == tuple(8 if k % 2 else 7 for k in range(1500))
     assert s.median_distance_m == pytest.approx(0.25)  # 0.5 for the moving ones, 0 for the parked ones
+
+
+def test_instances_from_points_by_hand():
+    """Points through the keyframe's GT pose; the object whose (grown) box holds most of them, if at least half."""
+    from evaluation.groundtruth import GtObject
+    from evaluation.report import instances_from_points
+
+    yaw = np.radians(30.0)
+    pole = GtObject(7, "pole", GroundBox((10.0, 0.0, 2.0), (0.3, 0.3, 4.0), 0.0))
+    sign = GtObject(8, "traffic_sign", GroundBox((14.0, 0.0, 2.0), (2.0, 0.2, 1.0), yaw))
+    T = np.eye(4)
+    T[:3, 3] = [5.0, 0.0, 0.0]  # keyframe 5 m along x: world = local + (5, 0, 0)
+    along = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+    on_sign = np.array([9.0, 0.0, 2.0]) + np.outer(np.linspace(-0.9, 0.9, 10), along)  # inside only when rotated
+    points = {
+        1: np.array([[5.0, 0.0, 1.0], [5.05, 0.05, 3.0], [5.1, -0.1, 0.5]]),  # on the pole
+        2: on_sign,
+        3: np.array([[5.0, 0.0, 1.0], [20.0, 5.0, 1.0], [21.0, 5.0, 1.0]]),  # one of three on the pole: nobody's
+        4: np.array([[5.0, 0.0, 1.0]]),  # keyframe without a GT pose
+    }
+    keyframe = {1: ("a", 0), 2: ("a", 0), 3: ("a", 0), 4: ("a", 9)}
+    got = instances_from_points(points, keyframe, {("a", 0): T}, [pole, sign])
+    assert got == {1: 7, 2: 8, 3: None, 4: None}
