@@ -6,7 +6,8 @@
   robotcar:PATH                                   Oxford Radar RobotCar session folder
 
 Sim query keys (and keyword options, which win): seed, agents, frames, cameras, width, height, hfov,
-speed, corner_accel, stagger, blocks, nthreads, trajectory (TUM file; repeatable as a list).
+speed, corner_accel, stagger, blocks, nthreads, mask_stride, routes, rolling (1: the LiDAR sweep rolls with the
+vehicle, motion distortion as a real spinning sensor has; sim.lidar), trajectory (TUM file; repeatable as a list).
 """
 from __future__ import annotations
 
@@ -16,7 +17,7 @@ from urllib.parse import parse_qsl
 
 from datasets.base import DatasetError, FrameSource
 
-_INT_KEYS = {"seed", "agents", "frames", "cameras", "width", "height", "blocks", "nthreads", "mask_stride"}
+_INT_KEYS = {"seed", "agents", "frames", "cameras", "width", "height", "blocks", "nthreads", "mask_stride", "rolling"}
 _FLOAT_KEYS = {"hfov", "speed", "stagger", "corner_accel"}
 
 
@@ -69,6 +70,7 @@ def _world(kind: str, path: str | None, seed: int, blocks: int):
 
 def build_simulation(spec: str, **opts):
     """The Simulation behind a sim spec (keyword options override the query string)."""
+    from sim.lidar import LidarModel
     from sim.run import SimConfig, Simulation
 
     parsed = parse_spec(spec)
@@ -87,6 +89,7 @@ def build_simulation(spec: str, **opts):
         trajectories=tuple(o.get("trajectories", ())),
         nthreads=int(o.get("nthreads", 0)), mask_stride=int(o.get("mask_stride", 4)),
         routes=str(o.get("routes", "auto")),
+        lidar=LidarModel(rolling=bool(int(o.get("rolling", 0)))),
     )
     return Simulation(world, config)
 

@@ -102,6 +102,15 @@ def keyframe_poses_changed(conn: sa.Connection, after: int, until: int) -> dict[
     return {(r.agent_id, int(r.seq)): pose_from_row(r, "world") for r in rows}  # later rows overwrite earlier
 
 
+def agent_maps(conn: sa.Connection, until: int) -> dict[str, str]:
+    """agent -> the map it was in at pose revision ``until`` (its newest row up to then)."""
+    rows = conn.execute(sa.text(
+        "SELECT a.agent_id, a.map_id FROM pose_revision_agents a JOIN (SELECT agent_id, max(revision) AS r "
+        "FROM pose_revision_agents WHERE revision <= :u GROUP BY agent_id) m "
+        "ON a.agent_id = m.agent_id AND a.revision = m.r"), {"u": until}).all()
+    return {r.agent_id: r.map_id for r in rows}
+
+
 def keyframe_pose_history(conn: sa.Connection, until: int) -> dict[tuple[str, int], list[tuple[int, np.ndarray]]]:
     """Every pose row up to ``until``, per keyframe in revision order (a restarted builder replays them)."""
     rows = conn.execute(sa.text(

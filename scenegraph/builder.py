@@ -2,7 +2,8 @@
 
 ``step()`` does, in order:
 1. each new pose revision R, one transaction: the keyframes R moves by more than the threshold get their
-   new pose (``FusionState.apply_poses``: re-transform, re-associate, merge, split), the tracks with
+   new pose, and the keyframes of agents whose map R joined to another their new map (``FusionState.apply_poses``:
+   re-transform, re-associate, merge, split; observations of different maps never associate), the tracks with
    observations in them are rebuilt, their map-layer keyframe nodes move (new keyframes get a node and
    odometry edges, R's loop closures become 'loop' edges), and for the newest R the roads and intersections are recomputed
    from the trajectories (stable ids: the previous RoadGraph); static observations that waited for a pose
@@ -24,8 +25,8 @@ from graph_store import scene_inputs as inputs
 from graph_store.scene_inputs import BuilderProgress
 from graph_store.scene_writer import GraphRevisionWriter
 from graph_store.worker_lock import worker_lock
-from scenegraph.builder_state import (BuilderState, keyframe_infos, loop_links, moved, restore, static_observation,
-                                      tracks_of)
+from scenegraph.builder_state import (BuilderState, keyframe_infos, keyframe_maps, loop_links, moved, restore,
+                                      static_observation, tracks_of)
 from scenegraph.builder_sync import LazyRevision, sync_links, sync_map, sync_roads, sync_tracks, write_fusion_diff
 from scenegraph.config import SceneGraphConfig
 from scenegraph.roads import build_road_graph
@@ -97,9 +98,10 @@ class SceneGraphBuilder:
             changed = inputs.keyframe_poses_changed(conn, state.progress.pose_revision, rev)
             new_poses = {k: T for k, T in changed.items() if moved(state.applied.get(k), T, params)}
             state.applied.update(new_poses)
+            maps = keyframe_maps(state, inputs.agent_maps(conn, rev), new_poses)
             tally.timings["read_poses"] += time.perf_counter() - t0
             first = LazyRevision(conn, GraphRevisionWriter, "pose_revision", str(rev), rev)
-            diff = state.fusion.apply_poses(new_poses)
+            diff = state.fusion.apply_poses(new_poses, maps)
             touched = write_fusion_diff(first, diff, state)
             tally.timings["static"] += time.perf_counter() - t0
             keys = set().union(*(state.dyn_keys_of_kf.get(k, set()) for k in new_poses))

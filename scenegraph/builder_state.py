@@ -47,6 +47,7 @@ class BuilderState:
     road_fields: dict[int, tuple] = field(default_factory=dict)  # road-layer node -> stored fields
     links: dict[int, tuple[int, int]] = field(default_factory=dict)  # node -> ('on' edge id, target node)
     map_layer: MapLayerState = field(default_factory=MapLayerState)
+    agent_map: dict[str, str] = field(default_factory=dict)  # agent -> its map at progress.pose_revision
 
 
 def moved(before: np.ndarray | None, after: np.ndarray, params: BuilderParams) -> bool:
@@ -55,6 +56,15 @@ def moved(before: np.ndarray | None, after: np.ndarray, params: BuilderParams) -
     dt = float(np.linalg.norm(after[:3, 3] - before[:3, 3]))
     cos = (np.trace(before[:3, :3].T @ after[:3, :3]) - 1) / 2
     return dt > params.move_threshold_m or math.acos(max(-1.0, min(1.0, cos))) > params.move_threshold_rad
+
+
+def keyframe_maps(state: BuilderState, agent_map: dict[str, str], new_poses: dict) -> dict[tuple, str]:
+    """The map of every keyframe that needs one now: those given a pose, and every applied keyframe of an
+    agent whose map changed (a join); ``state.agent_map`` becomes ``agent_map``."""
+    joined = {a for a, m in agent_map.items() if state.agent_map.get(a) != m}
+    keys = set(new_poses) | ({k for k in state.applied if k[0] in joined} if joined else set())
+    state.agent_map = dict(agent_map)
+    return {k: agent_map[k[0]] for k in keys if k[0] in agent_map}
 
 
 def replay_applied(history: dict, params: BuilderParams) -> dict[tuple, np.ndarray]:
@@ -106,6 +116,7 @@ def restore(store, config: SceneGraphConfig) -> BuilderState:
     with store.read() as conn:
         progress = inputs.read_progress(conn) or BuilderProgress(0, 0, 0)
         applied = replay_applied(inputs.keyframe_pose_history(conn, progress.pose_revision), params)
+        agent_map = inputs.agent_maps(conn, progress.pose_revision)
         static = inputs.observations_after(conn, 0, until_obs_id=progress.last_obs_id, kind="static")
         static_points = (inputs.static_points(conn, [o.obs_id for o in static], config.fusion.max_points_per_observation)
                          if config.fusion.box_from_points else {})
@@ -119,7 +130,7 @@ def restore(store, config: SceneGraphConfig) -> BuilderState:
         every_intersection_id = inputs.max_attribute(conn, "road", "intersection", "intersection_id")
         every_road_id = inputs.max_attribute(conn, "road", "road", "road_id")
         road_edges = inputs.current_edges(conn, ("road_from", "road_to"))
-    state = BuilderState(progress, FusionState(config.fusion), applied=applied)
+    state = BuilderState(progress, FusionState(config.fusion), applied=applied, agent_map=agent_map)
     _restore_static(state, static, members, params, static_points)
     _restore_tracks(state, dynamic, [n for n in nodes if n.layer == "dynamic"], track_members)
     _restore_roads(state, [n for n in nodes if n.layer == "road"], road_edges, every_intersection_id, every_road_id)
@@ -166,6 +177,7 @@ def _group_seqs(node_of: dict) -> dict[str, list[int]]:
 def _restore_static(state: BuilderState, rows: list[ObservationRow], members: dict[int, frozenset],
                     params: BuilderParams, points: dict | None = None) -> None:
     state.fusion.set_poses(state.applied)
+    state.fusion.assign_maps({k: state.agent_map[k[0]] for k in state.applied if k[0] in state.agent_map})
     obs = [s for s in (static_observation(o, params, points) for o in rows) if s is not None]
     placed = [s for s in obs if s.keyframe in state.applied]
     for s in obs:

@@ -2,8 +2,9 @@
 become one object; its class is voted, its box fitted to all its points, and it is believed (``confirmed``)
 only on enough evidence.
 
-Definition (independent of observation order): the link graph has an edge between two observations of the
-same canonical class when overlap volume / smaller box volume >= ``overlap_threshold`` or their ground-plane
+Definition (independent of observation order): the link graph has an edge between two observations of one
+map (``maps``: keyframes whose relative pose is known; keyframes of maps not yet joined are in frames unknown to
+each other, so their observations never link) and the same canonical class when overlap volume / smaller box volume >= ``overlap_threshold`` or their ground-plane
 centres are within the class's ``link_distance_m``, and between two classes of one ``confusable`` group when
 the overlap is >= ``cross_class_overlap`` of the smaller box (boxes in the world through their keyframe's
 current pose; see ``scenegraph.boxes``). Objects = connected components of that graph (chains are allowed:
@@ -79,6 +80,7 @@ class FusionState:
             self._group_reach[self._group[c]] = max(self._group_reach[self._group[c]], self._reach[c])
         self._by_keyframe: dict[Hashable, set] = defaultdict(set)
         self._poses: dict[Hashable, np.ndarray] = {}
+        self._map_of: dict[Hashable, Hashable] = {}  # keyframe -> map (absent: the one default map)
         self._grid: dict[tuple, set] = defaultdict(set)
         self._cells: dict[Hashable, list[tuple]] = {}
         self._adj: dict[Hashable, set] = {}
@@ -136,16 +138,30 @@ class FusionState:
         touched = self._place([ob.obs_id for ob in fresh], stats)
         return self._recompute(touched, set(), stats, cause="observations")
 
-    def apply_poses(self, changed: Mapping[Hashable, np.ndarray]) -> FusionDiff:
-        """A pose revision: re-transform the observations of the keyframes whose pose changed, then
-        split components that fell apart and merge those that now overlap."""
-        moved: list = []
+    def assign_maps(self, maps: Mapping[Hashable, Hashable]) -> None:
+        """The map of keyframes that have no observations yet (no diff: nothing moves)."""
+        for key, m in maps.items():
+            if self._by_keyframe.get(key) and self._map_of.get(key) != m:
+                raise ValidationError(f"maps[{key!r}]", "keyframe has observations; use apply_poses")
+            self._map_of[key] = m
+
+    def apply_poses(self, changed: Mapping[Hashable, np.ndarray],
+                    maps: Mapping[Hashable, Hashable] | None = None) -> FusionDiff:
+        """A pose revision: re-transform the observations of the keyframes whose pose changed (or whose map
+        did: ``maps``, when maps joined), then split components that fell apart and merge those that now
+        overlap."""
+        moved_keys: list = []
         for key, T in changed.items():
             T = _check_pose(key, T)
             if key in self._poses and np.array_equal(self._poses[key], T):
                 continue
             self._poses[key] = T
-            moved.extend(self._by_keyframe.get(key, ()))
+            moved_keys.append(key)
+        for key, m in (maps or {}).items():
+            if self._map_of.get(key) != m:
+                self._map_of[key] = m
+                moved_keys.append(key)
+        moved = [o for key in dict.fromkeys(moved_keys) for o in self._by_keyframe.get(key, ())]
         stats = _Stats(moved_observations=len(moved))
         former = self._unplace(moved)
         touched = self._place(moved, stats) | former
@@ -162,13 +178,13 @@ class FusionState:
         return self._recompute(former | set(gone), set(gone), _Stats(), cause="removal")
 
     # -- internals -----------------------------------------------------------------------------
-    def _cells_of(self, label: str, g: GroundBox) -> list[tuple]:
-        """Grid cells per association group; covering radius + half the group's link distance, so two
+    def _cells_of(self, label: str, g: GroundBox, map_id: Hashable) -> list[tuple]:
+        """Grid cells per map and association group; covering radius + half the group's link distance, so two
         observations whose centres are within the link distance always share a cell."""
         group = self._group[label]
         cell, r = self.params.grid_cell_m, g.xy_radius() + self._group_reach[group] / 2
         x, y = g.center[0], g.center[1]
-        return [(group, i, j) for i in range(math.floor((x - r) / cell), math.floor((x + r) / cell) + 1)
+        return [(map_id, group, i, j) for i in range(math.floor((x - r) / cell), math.floor((x + r) / cell) + 1)
                 for j in range(math.floor((y - r) / cell), math.floor((y + r) / cell) + 1)]
 
     def _linked(self, a: StaticObservation, g: GroundBox, b: StaticObservation, h: GroundBox,
@@ -198,7 +214,7 @@ class FusionState:
             self._world[o] = g
             if ob.points is not None and len(ob.points) and self.params.box_from_points:
                 self._world_points[o] = _thinned(ob.points, self.params.max_points_per_observation) @ T[:3, :3].T + T[:3, 3]
-            cells = self._cells_of(ob.label, g)
+            cells = self._cells_of(ob.label, g, self._map_of.get(ob.keyframe))
             self._cells[o] = cells
             candidates = set().union(*(self._grid[c] for c in cells))
             for c in cells:

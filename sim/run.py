@@ -135,7 +135,9 @@ class Simulation:
         T_lidar_vehicle = np.linalg.inv(self.T_vehicle_lidar)
         T_world_vehicle = self.routes[i].T_world_vehicle(t)
         T_world_lidar = T_world_vehicle @ self.T_vehicle_lidar
-        sweep = self.lidar.sweep(T_world_lidar, t, np.random.default_rng([self.config.seed, i, k]))
+        T_start = (self.routes[i].T_world_vehicle(t - 1.0 / self.config.lidar.rate_hz) @ self.T_vehicle_lidar
+                   if self.config.lidar.rolling else None)
+        sweep = self.lidar.sweep(T_world_lidar, t, np.random.default_rng([self.config.seed, i, k]), T_start)
         cams, dets = [], {}
         boxes = self.boxes_at(t) if self.renderers else {}
         corners = self.caster.object_corners(t) if self.renderers else None  # objects but buildings: exact pixels

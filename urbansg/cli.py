@@ -106,11 +106,13 @@ def demo_cmd(
     frames: Optional[int] = typer.Option(None, help="LiDAR frames per agent (10 Hz; default: the demo's, 600)"),
     out: str = typer.Option("demo-out", help="output folder (urbansg.duckdb, report.json, trajectories, pictures)"),
     db: Optional[str] = typer.Option(None, help="store URL (default: duckdb in the output folder; PostgreSQL works too)"),
+    rolling_lidar: Optional[bool] = typer.Option(None, "--rolling-lidar/--instant-lidar",
+                                                 help="LiDAR sweeps with motion distortion (default: the demo's)"),
 ) -> None:
     """The whole system on a simulated run: server, agents over real gRPC, SLAM, scene graph, evaluation."""
     from urbansg.demo import DemoConfig, run_demo
 
-    given = {k: v for k, v in (("seed", seed), ("frames", frames)) if v is not None}
+    given = {k: v for k, v in (("seed", seed), ("frames", frames), ("rolling_lidar", rolling_lidar)) if v is not None}
     run_demo(DemoConfig(agents=agents, world=world, trajectories=tuple(trajectory or ()), out=out, db=db, **given))
 
 

@@ -46,6 +46,7 @@ class DemoConfig:
     speed: float = 8.0
     blocks: int = 5
     routes: str = "showcase"  # procedural only: showcase | hub (sim.routes)
+    rolling_lidar: bool = False  # the sweep rolls with the vehicle (motion distortion; sim.lidar)
     camera_width: int = 256
     camera_height: int = 144
     launch_stagger_s: float = 4.0  # wall-clock delay between agent launches (the simulated clock staggers too)
@@ -60,7 +61,7 @@ class DemoConfig:
         else:
             raise ValueError(f"--world {self.world!r}: expected procedural or osm:FILE")
         query = (f"seed={self.seed}&agents={self.agents}&frames={self.frames}&speed={self.speed:g}"
-                 f"&width={self.camera_width}&height={self.camera_height}")
+                 f"&width={self.camera_width}&height={self.camera_height}" + ("&rolling=1" if self.rolling_lidar else ""))
         return base + query + "".join(f"&trajectory={quote(str(Path(t).resolve()))}" for t in self.trajectories)
 
 

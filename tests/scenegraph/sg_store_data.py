@@ -43,10 +43,12 @@ def batch(agent: str, seq: int, statics=(), dynamics=()) -> ObservationBatchReco
     return ObservationBatchRecord(agent, seq, n, tuple(statics), tuple(dynamics), digest)
 
 
-def publish(store, poses: dict[tuple[str, int], np.ndarray], cause: str = "test") -> int:
-    """A pose revision holding the given keyframe poses (a delta: other keyframes keep theirs)."""
-    agents = sorted({a for a, _ in poses})
-    return store.write_pose_revision(cause, [AgentTransformRecord(a, f"map-{a}", np.eye(4)) for a in agents],
+def publish(store, poses: dict[tuple[str, int], np.ndarray], cause: str = "test", maps: dict | None = None) -> int:
+    """A pose revision holding the given keyframe poses (a delta: other keyframes keep theirs); every agent is
+    in one map unless ``maps`` (agent -> map id) says otherwise."""
+    agents = sorted({a for a, _ in poses} | set(maps or ()))
+    return store.write_pose_revision(cause, [AgentTransformRecord(a, (maps or {}).get(a, "map"), np.eye(4))
+                                             for a in agents],
                                      [KeyframePoseRecord(a, s, T) for (a, s), T in sorted(poses.items())])
 
 

@@ -53,6 +53,22 @@ def test_join_merges_and_undoing_it_splits(two_agents):
     assert SceneGraphBuilder(store).step().revisions == ()  # a restart after a split finds the same parts
 
 
+def test_maps_not_yet_joined_keep_their_objects_apart_until_the_join(two_agents, tmp_path):
+    """Both agents' frames start at the identity: the light is at the same numbers in both maps, but their
+    relative pose is unknown, so it is two objects; the join (a2's map becomes a1's, poses unchanged) merges
+    them, caused by that revision; a restarted builder sees the same."""
+    store, builder = two_agents, SceneGraphBuilder(two_agents)
+    publish(store, {("a1", 0): pose(), ("a2", 0): pose()}, maps={"a1": "map-a1", "a2": "map-a2"})
+    assert builder.step().events == {"create": 2}
+    assert SceneGraphBuilder(store).step().revisions == ()  # a restart places them in their maps too
+    joined = publish(store, {}, "map_join", maps={"a1": "map-a1", "a2": "map-a1"})
+    report = builder.step()
+    assert report.events == {"merge": 1}
+    (merge,) = [e for e in store.events(report.revisions[0] - 1) if e.kind == "merge"]
+    assert merge.cause_ref == str(joined) and len(static_nodes(store)) == 1
+    assert SceneGraphBuilder(store).step().revisions == ()
+
+
 def test_observations_wait_for_a_pose_and_small_moves_are_ignored(store):
     store.register_agent("a1")
     ingest(store, keyframes("a1", [0, 1]) + [batch("a1", 0, [static("tree", (5, 0, 2), (2, 2, 4))]),

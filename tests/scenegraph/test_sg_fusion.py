@@ -264,3 +264,47 @@ def test_static_point_outliers_in_front_and_behind_are_dropped():
     assert keep[:200].mean() > 0.97 and not keep[200:].any()
     b = box_from_points(np.vstack([tree, background, occluder])[keep])
     assert 18 < b.center[0] < 22 and b.size[0] < 6
+
+
+def test_observations_of_maps_not_yet_joined_never_associate_and_merge_when_the_maps_join():
+    """Two unjoined maps share no frame: a tree of map b that lands on a tree of map a in numbers is another
+    object; when b joins a (new poses in a's frame and a's map id), the same tree merges; a map change alone
+    (same numbers) re-associates too."""
+    tree = box(5.0, 2.0, size=(3, 3, 6))
+    obs = [StaticObservation("a/0/0", "tree", tree, ("a", 0)), StaticObservation("b/0/0", "tree", tree, ("b", 0)),
+           StaticObservation("b/1/0", "tree", box(9.0, 2.0, size=(3, 3, 6)), ("b", 1))]
+    state, store = FusionState(), ModelStore()
+    state.assign_maps({("a", 0): "map-a", ("b", 0): "map-b", ("b", 1): "map-b"})
+    store.apply(state.add_observations(obs, {("a", 0): pose(), ("b", 0): pose(), ("b", 1): pose(-4.0, 0.0)}))
+    assert partition(state) == {frozenset({"a/0/0"}), frozenset({"b/0/0", "b/1/0"})}
+    joined = state.apply_poses({}, maps={("b", 0): "map-a", ("b", 1): "map-a"})  # b's frame happened to be a's
+    store.apply(joined)
+    assert partition(state) == {frozenset({"a/0/0", "b/0/0", "b/1/0"})}
+    assert [e.kind for e in joined.events] == ["merge"] and store.matches(state)
+    with pytest.raises(ValidationError, match=r"maps\["):
+        state.assign_maps({("a", 0): "map-b"})  # a keyframe with observations changes map only by apply_poses
+
+
+@pytest.mark.parametrize("seed", [3, 4])
+def test_partition_with_maps_equals_the_oracle_per_map(seed):
+    """Random maps per keyframe, then joins: the components are the oracle's components within each map."""
+    rng = np.random.default_rng(seed)
+    obs, poses = _scene(seed, 25, 3)
+    maps = {k: f"m{int(rng.integers(3))}" for k in poses}
+    state = FusionState()
+    state.assign_maps(maps)
+    state.add_observations(obs, poses)
+
+    def oracle():
+        out = set()
+        for m in set(maps.values()):
+            mine = [o for o in obs if maps[o.keyframe] == m]
+            out |= _oracle_partition(mine, poses, 0.01) if mine else set()
+        return out
+
+    assert partition(state) == oracle()
+    for joined in ("m1", "m2"):  # m1 joins m0, then m2 does
+        change = {k: "m0" for k, m in maps.items() if m == joined}
+        maps.update(change)
+        state.apply_poses({}, maps=change)
+        assert partition(state) == oracle()

@@ -55,6 +55,41 @@ def test_a_wall_is_hit_at_its_distance_over_the_ray_cosines():
     assert np.all(pts.labels >> 16 == 7)
 
 
+def test_a_rolling_sweep_sees_the_wall_from_where_the_sensor_was_when_each_column_fired():
+    """Driving at 0.8 m per sweep towards a wall at x = 20: column j fires at fraction (j + 1) / steps of the
+    sweep, from x = 0.8 (j + 1) / steps, and reports the point in that moment's frame (no compensation): its x
+    is 20 minus that. Turning by 30 degrees during the sweep: column j's beam is turned by 30 (j + 1) / steps
+    degrees, so a point's x over its ray cosines gives where it fired from. Without motion: the instant sweep."""
+    from scipy.spatial.transform import Rotation
+
+    mb = MeshBuilder()
+    mb.add([[20, -80, -10], [20, 80, -10], [20, 80, 30], [20, -80, 30]], [[0, 1, 2], [0, 2, 3]], 50, instance=7)
+    model = LidarModel(azimuth_steps=360, range_noise_std=0.0, dropout=0.0, rolling=True)
+    lidar = Lidar(WorldCaster(tiny_world(mb)), model)
+    start, end = np.eye(4), np.eye(4)
+    end[0, 3] = 0.8
+    sweep = lidar.sweep(end, 0.0, np.random.default_rng(0), start)
+    az = np.arctan2(sweep.points[:, 1], sweep.points[:, 0]) % (2 * np.pi)
+    column = np.rint(az / (2 * np.pi / model.azimuth_steps)).astype(int) % model.azimuth_steps
+    assert len(sweep.points) > 1000
+    assert np.allclose(sweep.points[:, 0], 20.0 - 0.8 * (column + 1) / model.azimuth_steps, atol=1e-3)
+
+    turned = end.copy()
+    turned[:3, :3] = Rotation.from_euler("z", 30, degrees=True).as_matrix()
+    sweep = lidar.sweep(turned, 0.0, np.random.default_rng(0), start)
+    local = sweep.points[:, :3].astype(float)
+    az = np.arctan2(local[:, 1], local[:, 0]) % (2 * np.pi)
+    column = np.rint(az / (2 * np.pi / model.azimuth_steps)).astype(int) % model.azimuth_steps
+    f = (column + 1) / model.azimuth_steps
+    yaw = np.radians(30.0) * f
+    world_x = np.cos(yaw) * local[:, 0] - np.sin(yaw) * local[:, 1] + 0.8 * f  # the firing pose, by hand
+    assert np.allclose(world_x, 20.0, atol=1e-3)
+
+    still = lidar.sweep(end, 0.0, np.random.default_rng(0), end)
+    instant = Lidar(WorldCaster(tiny_world(mb)), EXACT).sweep(end, 0.0, np.random.default_rng(0))
+    assert np.allclose(np.sort(still.points[:, 0]), np.sort(instant.points[:, 0]), atol=1e-4)
+
+
 def test_range_noise_and_dropout_follow_their_parameters():
     model = LidarModel(azimuth_steps=720, range_noise_std=0.05, dropout=0.2)
     lidar = Lidar(WorldCaster(tiny_world(ground())), model)
