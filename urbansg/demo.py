@@ -291,6 +291,7 @@ def _evaluate(db_url: str, sim, agent_ids, time_offset: float, out: Path, config
         report = compute_report(inputs, gt, {"wall_s": wall, "keyframes_per_s": n / wall if wall else 0.0,
                                              "slam_wait_s": settled.get("slam_wait_s", float("nan"))})
         judged = _judge_events(store, gt, sim)
+        roads = _roads(store)
         traj_dir = out / "trajectories"
         export_trajectories(store, traj_dir)
         loop_pairs = _loop_pairs(store)
@@ -306,6 +307,7 @@ def _evaluate(db_url: str, sim, agent_ids, time_offset: float, out: Path, config
     doc["run"] = {"dataset": spec, "seed": config.seed, "agents": len(agent_ids), "frames_per_agent": config.frames,
                   "time_offset_s": time_offset, "store": db_url, **settled, "builder_steps_after_stop": builder_steps}
     doc["events_judged"] = judged
+    doc["roads"] = roads
     doc["scenario"] = _scenario(sim, config)
     doc["loop_pairs"] = loop_pairs
     doc["files"] = _pictures(db_url, out)
@@ -326,6 +328,16 @@ def _judge_events(store, gt, sim) -> dict:
     instance_of = instances_from_points(points, {r.obs_id: r.keyframe for r in rows}, gt.T_world_keyframe,
                                         furniture(sim.world))
     return {k: list(v) for k, v in judge_events(store, instance_of).items()}
+
+
+def _roads(store) -> dict:
+    """The road layer's roads: how many, their driven length, by kind (between intersections, dead end, ...)."""
+    roads = [n for n in store.nodes_as_of(None, layer="road") if n.kind == "road"]
+    kinds: dict[str, int] = {}
+    for n in roads:
+        kinds[n.attributes.get("kind", "")] = kinds.get(n.attributes.get("kind", ""), 0) + 1
+    return {"count": len(roads), "length_m": round(sum(float(n.attributes.get("length_m", 0.0)) for n in roads), 1),
+            "by_kind": kinds}
 
 
 def _judged(doc: dict, kind: str) -> str:
@@ -405,7 +417,8 @@ def _print_summary(doc: dict, out: Path, db_url: str, console) -> None:
         f"against {so['reference']} seen)\n"
         f"intersections: {it['count']} (all passed: P {it['precision']:.2f} R {it['recall']:.2f} F1 {it['f1']:.2f}; "
         f"turned: R {it['turned']['recall']:.2f} of {it['turned']['reference']}; strict 15 m one-to-one: "
-        f"F1 {it['strict']['f1']:.2f})\n"
+        f"F1 {it['strict']['f1']:.2f}); roads: {doc['roads']['count']} ({doc['roads']['length_m']:.0f} m; "
+        + ", ".join(f"{v} {k}" for k, v in sorted(doc["roads"]["by_kind"].items())) + ")\n"
         f"dynamic tracks: {dt['count']} ({dt['parked']} parked, {dt['moving']} moving; {dt.get('following')} follow an actor, "
         f"{dt.get('tracks_per_actor')} per actor, state right {dt.get('state_accuracy')}); events: {ev['merge']} merges, "
         f"{ev['split']} splits ({_judged(doc, 'merge')} merges and {_judged(doc, 'split')} splits judged right), "
