@@ -26,6 +26,7 @@ BENCHMARKS: dict[str, list[str]] = {
     "slam": [],
     "scenegraph": [],
     "query": [],
+    "demo": [],
     "load": ["--seconds", "120"],  # the 10-minute run: python -m bench.load --seconds 600
 }
 # smaller sizes for a quick look (--quick): same code paths, minutes instead of tens of minutes
@@ -37,6 +38,7 @@ QUICK: dict[str, list[str]] = {
     "slam": ["--sizes", "5000"],
     "scenegraph": ["--observations", "10000", "--moves", "1000,10000"],
     "query": ["--versions", "200000", "--queries", "100"],
+    "demo": ["--frames", "200"],
     "load": ["--seconds", "20"],
 }
 

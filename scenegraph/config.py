@@ -41,8 +41,8 @@ class FusionParams:
     link_distance_m: tuple[tuple[str, float], ...] = (("tree", 1.0), ("traffic sign", 0.5), ("traffic light", 0.5),
                                                      ("pole", 0.5))  # same class: ground-plane centres this close link
     # -- evidence before an object is believed --
-    min_keyframes: int = 3  # confirmed only when observed from at least this many keyframes ...
-    min_existence: float = 0.5  # ... and its existence score (noisy-or of each keyframe's best score) reaches this
+    min_keyframes: int = 2  # confirmed only when observed from at least this many keyframes ...
+    min_existence: float = 0.7  # ... and its existence score (noisy-or of each keyframe's best score) reaches this
     max_footprint_m: tuple[tuple[str, float], ...] = (("tree", 7.0), ("traffic sign", 2.0), ("traffic light", 2.0),
                                                       ("pole", 2.0))  # a longer fused footprint side: not this class
     # -- boxes from all observed points --

@@ -32,9 +32,9 @@ def only(state: FusionState):
 
 
 # --- evidence -------------------------------------------------------------------------------------------------
-def test_an_object_is_confirmed_by_three_keyframes_and_its_existence_is_the_noisy_or_of_keyframe_scores():
+def test_an_object_is_confirmed_by_min_keyframes_keyframes_and_its_existence_is_the_noisy_or_of_keyframe_scores():
     scores = [0.5, 0.4, 0.7]
-    state = FusionState()
+    state = FusionState(FusionParams(min_keyframes=3, min_existence=0.5))
     kf = {("a", k): pose() for k in range(3)}
     state.add_observations([StaticObservation(0, "tree", box(5, 0), ("a", 0), scores[0])], kf)
     assert not only(state).confirmed  # one keyframe: a candidate, kept
@@ -47,6 +47,19 @@ def test_an_object_is_confirmed_by_three_keyframes_and_its_existence_is_the_nois
     obj = only(state)
     expected = 1 - (1 - 0.9) * (1 - 0.4) * (1 - 0.7)  # keyframe 0's best score is 0.9
     assert obj.confirmed and obj.n_keyframes == 3 and math.isclose(obj.existence, expected, abs_tol=1e-6)
+
+
+def test_the_default_evidence_is_two_keyframes_and_existence_0_7():
+    kf = {("a", k): pose() for k in range(2)}
+    weak = FusionState()
+    weak.add_observations([StaticObservation(k, "tree", box(5, 0), ("a", k), 0.4) for k in range(2)], kf)
+    assert not only(weak).confirmed  # 1 - 0.6 ** 2 = 0.64 < 0.7
+    strong = FusionState()
+    strong.add_observations([StaticObservation(k, "tree", box(5, 0), ("a", k), s) for k, s in enumerate((0.5, 0.5))], kf)
+    assert only(strong).confirmed  # 0.75 from two keyframes
+    single = FusionState()
+    single.add_observations([StaticObservation(0, "tree", box(5, 0), ("a", 0), 0.99)], kf)
+    assert not only(single).confirmed  # one keyframe, however sure
 
 
 def test_weak_evidence_stays_a_candidate_and_is_never_deleted():
