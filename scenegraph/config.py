@@ -72,6 +72,7 @@ class FusionParams:
 class TrackParams:
     jump_m: float = 30.0  # a jump of at least this between consecutive observations starts a new track (paper: 30 m)
     parked_motion_m: float = 8.0  # motion extent below this = parked (paper: 8 m)
+    motion_trim_fraction: float = 0.2  # positions farthest from the median left out of the motion extent
     link_max_distance_m: float = 30.0  # tracks farther than this from every road (any kind)/intersection stay unlinked
     intersection_link_radius_m: float = 15.0  # within this of an intersection the track links to it, not a road
     link_samples: int = 20  # positions per track used to find the nearest road

@@ -5,9 +5,12 @@ Definitions:
 - a track is the observations of one key ordered by stamp (ties by position, so input order does not
   matter); a step of >= ``jump_m`` (30 m) between consecutive observations starts a new track segment
   (a tracker id re-used for another object, or a lost and re-found track);
-- motion extent = the largest ground-plane distance between any two positions of the segment (its
-  diameter; unlike path length it does not grow with position noise while the object stands still);
-  parked when the extent < ``parked_motion_m`` (8 m), moving otherwise;
+- motion extent = the largest ground-plane distance between any two positions of the segment after dropping
+  the ``motion_trim_fraction`` (20 %) of positions farthest from the segment's median position (a trimmed
+  diameter: unlike path length it does not grow with position noise while the object stands still, and unlike
+  the plain diameter one stray position - a partial view, background points in the box - does not make a parked
+  car move; a moving object's ends are trimmed by at most that share of its path); parked when the extent <
+  ``parked_motion_m`` (8 m), moving otherwise;
 - a segment's label is the most frequent canonical label of its observations (ties alphabetically);
 - linking: the mean ground-plane distance of up to ``link_samples`` evenly spread positions to each
   intersection (a point) and each road of any kind (its polyline: through, dead-end and free roads); the
@@ -85,6 +88,17 @@ def motion_extent(positions: np.ndarray) -> float:
     return float(pdist(xy).max()) if len(xy) > 1 else 0.0
 
 
+def trimmed_motion_extent(positions: np.ndarray, trim_fraction: float) -> float:
+    """``motion_extent`` of the positions left after dropping the ``trim_fraction`` farthest from their median
+    (ground plane; ties kept; at least two positions stay)."""
+    xy = np.asarray(positions, dtype=float)[:, :2]
+    if len(xy) < 3 or trim_fraction <= 0:
+        return motion_extent(xy)
+    d = np.linalg.norm(xy - np.median(xy, axis=0), axis=1)
+    keep = max(2, int(np.ceil(len(xy) * (1.0 - trim_fraction))))
+    return motion_extent(xy[d <= np.sort(d)[keep - 1]])
+
+
 def build_tracks(observations: Iterable[DynamicObservation], params: TrackParams = TrackParams()) -> TrackSet:
     by_key: dict[tuple, list[DynamicObservation]] = defaultdict(list)
     for ob in observations:
@@ -98,7 +112,7 @@ def build_tracks(observations: Iterable[DynamicObservation], params: TrackParams
         jumps += len(cuts) - 2
         for segment, (a, b) in enumerate(zip(cuts[:-1], cuts[1:])):
             part = obs[a:b]
-            extent = motion_extent(pos[a:b])
+            extent = trimmed_motion_extent(pos[a:b], params.motion_trim_fraction)
             labels = Counter(o.label for o in part)
             label = min(labels, key=lambda lab: (-labels[lab], lab))
             tracks.append(Track(key, segment, label, np.array([o.stamp for o in part]), pos[a:b].copy(), extent,

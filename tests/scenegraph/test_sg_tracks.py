@@ -29,7 +29,25 @@ def test_a_car_that_moves_5_m_is_parked_and_20_m_moving():
     (parked,) = build_tracks(observations(line((0, 0), (5, 0), 30))).tracks
     (moving,) = build_tracks(observations(line((0, 0), (20, 0), 30))).tracks
     assert (parked.state, moving.state) == (PARKED, MOVING)
-    assert np.isclose(parked.motion_m, 5.0) and np.isclose(moving.motion_m, 20.0)
+    assert np.isclose(parked.motion_m, trimmed_oracle(line((0, 0), (0, 5), 30)))
+    assert np.isclose(moving.motion_m, trimmed_oracle(line((0, 0), (20, 0), 30))) and moving.motion_m > 15.0
+
+
+def trimmed_oracle(xy, trim=0.2) -> float:
+    """Brute force: keep the ceil(80 %) positions nearest the median, largest pairwise distance among them."""
+    xy = np.asarray(xy, float)[:, :2]
+    d = np.linalg.norm(xy - np.median(xy, axis=0), axis=1)
+    kept = xy[np.argsort(d, kind="stable")[: int(np.ceil(len(xy) * (1 - trim)))]]
+    return max(np.linalg.norm(a - b) for a in kept for b in kept)
+
+
+def test_a_few_stray_positions_do_not_make_a_parked_car_move():
+    """A parked car seen 20 times where it stands and 3 times 12 m off (a partial view, background in its box):
+    the plain diameter calls it moving, the trimmed one does not."""
+    xy = np.vstack([np.random.default_rng(1).normal((10.0, 2.0), 0.3, (20, 2)), [[22.0, 2.0], [21.5, 2.5], [-2.0, 2.0]]])
+    (track,) = build_tracks(observations(xy)).tracks
+    assert motion_extent(np.column_stack([xy, np.zeros(len(xy))])) > 20.0
+    assert track.state == PARKED and np.isclose(track.motion_m, trimmed_oracle(xy))
 
 
 def test_position_noise_does_not_make_a_parked_car_move():
