@@ -6,7 +6,7 @@ the ratio to the drive itself: the agents' simulated drive time (the span from t
 the last agent's last frame). A ratio below 1 means the whole system keeps up with the vehicles in real time on
 this machine. The load average is recorded: the machines are shared.
 
-    .venv/bin/python -m bench.demo [--frames 600] [--repeats 1]
+    .venv/bin/python -m bench.demo [--frames 600] [--repeats 1] [--out FOLDER]
 """
 from __future__ import annotations
 
@@ -21,6 +21,7 @@ def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=None, help="frames per agent (default: the demo's)")
     parser.add_argument("--repeats", type=int, default=1)
+    parser.add_argument("--out", default=None, help="keep the (last) run's output here instead of a scratch folder")
     args = parser.parse_args(argv)
 
     from datasets.spec import build_simulation
@@ -34,7 +35,7 @@ def main(argv=None) -> dict:
     for _ in range(args.repeats):
         with tempfile.TemporaryDirectory(prefix="urbansg-bench-demo-") as tmp:
             t0 = time.perf_counter()
-            report = run_demo(DemoConfig(**{**config.__dict__, "out": tmp}))
+            report = run_demo(DemoConfig(**{**config.__dict__, "out": args.out or tmp}))
             walls.append(time.perf_counter() - t0)
             streams.append(float(report["timing"]["wall_s"]))
         load.append(os.getloadavg()[0])

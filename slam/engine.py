@@ -239,11 +239,15 @@ class SlamEngine:
                                         scan, self._join_config if joining else cfg)
                     if edge is None:
                         continue
-                    confirmations = self._confirm_join(arrival, cand.key, key, edge.T_target_source) if joining else []
-                    if confirmations is not None:
+                    if not joining:
+                        return [edge]
+                    confirmations, refused = self._confirm_join(arrival, cand.key, key, edge.T_target_source)
+                    if not refused and len(confirmations) >= self._join_config.join_confirmations:
                         return [edge, *confirmations]
-                    self._pending_joins = [*self._pending_joins[-(MAX_PENDING_JOINS - 1):],
-                                           _PendingJoin(edge, cand.key, key, agent.travel + cfg.join_pending_m)]
+                    if not refused:  # confirmations found so far count; the rest may still be on their way
+                        self._pending_joins = [*self._pending_joins[-(MAX_PENDING_JOINS - 1):],
+                                               _PendingJoin(edge, cand.key, key, agent.travel + cfg.join_pending_m,
+                                                            tuple(confirmations))]
                 break  # one candidate per keyframe and kind bounds the worker's cost
         return self._proximity(agent_id, key, arrival, scan)
 
@@ -303,29 +307,37 @@ class SlamEngine:
                 continue
             if agent_id != source_agent:
                 continue
-            edges = self._confirm_join(arrival, pending.target, pending.source, pending.edge.T_target_source,
-                                       upto=key + 1, either_side=True)
-            if edges is not None:
+            edges, refused = self._confirm_join(arrival, pending.target, pending.source, pending.edge.T_target_source,
+                                                upto=key + 1, either_side=True, have=pending.confirmations)
+            if refused:
                 self._pending_joins.remove(pending)
-                return [replace(pending.edge, query_arrival=arrival), *edges]
+                continue
+            confirmations = (*pending.confirmations, *edges)
+            if len(confirmations) >= self._join_config.join_confirmations:
+                self._pending_joins.remove(pending)
+                return [replace(e, query_arrival=arrival) for e in (pending.edge, *confirmations)]
+            pending.confirmations = confirmations
         return []
 
     def _confirm_join(self, arrival: int, target: int, source: int, T_target_source: np.ndarray,
-                      upto: int | None = None, either_side: bool = False) -> list[LoopEdge] | None:
+                      upto: int | None = None, either_side: bool = False,
+                      have: tuple[LoopEdge, ...] = ()) -> tuple[list[LoopEdge], bool]:
         """Sequence consistency of a loop that would join two maps: ``join_confirmations`` more keyframes
         (``join_confirm_spacing`` apart) must also verify across the two maps at the transform this loop implies.
         Candidates: the query agent's earlier keyframes against the target map, and the target agent's keyframes
         on either side of the target against the query's map (where the agents part at a junction, one turned
-        and the other drove on, only one side has a counterpart). Returns their loop edges, applied after the joining one (kind
-        "proximity": each pairs a keyframe with the other map's keyframe nearest its predicted pose), or None
-        when the join is not confirmed. A wrong place that happens to align (a repetitive street, a view
+        and the other drove on, only one side has a counterpart). Returns (the confirming loop edges found, refused):
+        the edges are applied after the joining one once there are enough (kind "proximity": each pairs a keyframe
+        with the other map's keyframe nearest its predicted pose); ``have``: confirmations an earlier try found
+        (their pairs are not tried again, and they count towards the number needed); refused: a pair verified
+        somewhere else than the join predicts, evidence against it. A wrong place that happens to align (a repetitive street, a view
         matched the wrong way round) does not line up along the sequence; loops within a map are checked by
         the optimiser's robust kernel instead. Stateless, so a replay rebuilds the same graph."""
         cfg = self._join_config
         agent_id, target_agent = self.nodes[source][0], self.nodes[target][0]
         map_t, map_s = self.maps.map_of(target_agent), self.maps.map_of(agent_id)
         if cfg.join_confirmations <= 0 or map_t == map_s:
-            return []
+            return [], False
         D = self.graph.pose(target) @ T_target_source @ np.linalg.inv(self.graph.pose(source))  # source map -> target map
         D_inv = np.linalg.inv(D)
         upto = source if upto is None else upto  # nodes that exist when the join is (re)tried
@@ -337,10 +349,12 @@ class SlamEngine:
         if not either_side:
             pairs += [(n, self._nearest_in(map_s, D_inv @ self.graph.pose(n), upto))
                       for n in self._spaced(target_agent, target, backwards_only=False, n=2 * cfg.join_confirmations)]
-        pairs = list(dict.fromkeys((t, s) for t, s in pairs if t is not None and s is not None and (t, s) != (target, source)))
+        done = {(self.key_of[(e.target_agent, e.target_seq)], self.key_of[(e.source_agent, e.source_seq)]) for e in have}
+        pairs = list(dict.fromkeys((t, s) for t, s in pairs if t is not None and s is not None
+                                   and (t, s) != (target, source) and (t, s) not in done))
         t0 = time.perf_counter()
         try:
-            return self._confirm_pairs(arrival, pairs, D, cfg.join_confirmations)
+            return self._confirm_pairs(arrival, pairs, D, cfg.join_confirmations - len(have))
         finally:
             self.timings.verification += time.perf_counter() - t0
 
@@ -378,10 +392,10 @@ class SlamEngine:
         dist = np.linalg.norm(self._positions[candidates] - predicted[:3, 3][None], axis=1)
         return None if dist.min() > self._join_config.join_confirm_max_dist else int(candidates[int(dist.argmin())])
 
-    def _confirm_pairs(self, arrival: int, pairs: list, D: np.ndarray, needed: int) -> list[LoopEdge] | None:
-        """Verify (target-map node, source-map node) pairs from the transform D implies until ``needed`` agree.
-        A pair that verifies somewhere else refuses the join (evidence against it); one that does not verify at
-        all (occlusion, a view the other way round) only fails to confirm."""
+    def _confirm_pairs(self, arrival: int, pairs: list, D: np.ndarray, needed: int) -> tuple[list[LoopEdge], bool]:
+        """Verify (target-map node, source-map node) pairs from the transform D implies until ``needed`` agree:
+        (the agreeing edges, refused). A pair that verifies somewhere else refuses the join (evidence against
+        it); one that does not verify at all (occlusion, a view the other way round) only fails to confirm."""
         cfg = self._join_config
         edges: list[LoopEdge] = []
         for t, s in pairs:
@@ -395,11 +409,11 @@ class SlamEngine:
             E = np.linalg.inv(T_init) @ verdict.T_target_source
             angle = np.degrees(np.arccos(np.clip((np.trace(E[:3, :3]) - 1) / 2, -1, 1)))
             if np.linalg.norm(E[:3, 3]) > cfg.join_confirm_t or angle > cfg.join_confirm_r:
-                return None
+                return [], True
             (ta, ts), (sa, ss) = self.nodes[t], self.nodes[s]
             edges.append(LoopEdge(arrival, ta, ts, sa, ss, verdict.T_target_source, "proximity", float("nan"),
                                   verdict.fitness, verdict.inlier_ratio))
-        return edges if len(edges) == needed else None
+        return edges, False
 
     # -- scans -------------------------------------------------------------------------------
     def _cache_scan(self, key: int, scan: PreparedScan) -> None:
@@ -455,6 +469,7 @@ class _PendingJoin:
     target: int
     source: int
     expires_travel: float  # the query agent's travel after which it is dropped
+    confirmations: tuple = ()  # confirming edges found so far (they count; their pairs are not tried again)
 
 
 def _with_joined(edge: LoopEdge, joined: bool) -> LoopEdge:

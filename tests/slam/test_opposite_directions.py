@@ -60,3 +60,42 @@ def test_without_half_turn_and_sequence_checks_the_street_joins_through_a_wrong_
     engine = run_engine(opposite_keyframes, SlamConfig(verify_half_turn=False, join_confirmations=0))
     errors = [edge_error(opposite_keyframes, e) for e in engine.loop_edges]
     assert max(r for _, r in errors) > 90.0
+
+
+
+def test_confirmations_found_in_different_tries_add_up(monkeypatch):
+    """Where agents meet head-on, one try of a join may find only one counterpart (the other agent's next keyframes
+    have not arrived, the query agent is leaving the street): the confirmations of successive tries count
+    together, a later try does not verify the pairs found before again, and a refusal drops the waiting join.
+    (Before, a join whose tries each found one of its two confirmations never joined: the showcase demo's agent 2
+    on one arrival order.) The geometry of each try is the real engine's; here it is replaced by a script."""
+    from slam.engine import LoopEdge, SlamEngine, _PendingJoin
+
+    engine = SlamEngine(SlamConfig(join_confirmations=2, join_pending_m=100.0))
+    desc = np.zeros((engine.params.rings, engine.params.sectors))
+    for agent in ("a", "b"):
+        for seq in range(4):
+            T = np.eye(4)
+            T[0, 3] = 8.0 * seq
+            engine.add_keyframe(agent, seq, len(engine.nodes), T, desc, replay_edges=[])  # no detection
+    assert engine.maps.map_of("a") != engine.maps.map_of("b")
+    join = LoopEdge(0, "a", 1, "b", 1, np.eye(4), "scancontext", 0.1, 0.5, 0.9)
+    confirm = [LoopEdge(0, "a", 0, "b", 2, np.eye(4), "proximity", float("nan"), 0.9, 0.9),
+               LoopEdge(0, "a", 2, "b", 3, np.eye(4), "proximity", float("nan"), 0.9, 0.9)]
+    seen_have = []
+
+    def scripted(self, arrival, target, source, T, upto=None, either_side=False, have=()):
+        seen_have.append(tuple(have))
+        return [confirm[len(have)]], False
+
+    monkeypatch.setattr(SlamEngine, "_confirm_join", scripted)
+    engine._pending_joins = [_PendingJoin(join, engine.key_of[("a", 1)], engine.key_of[("b", 1)], 1e9, ())]
+    assert engine._retry_pending_joins("b", engine.key_of[("b", 3)], 50) == []  # one of two so far: waits
+    applied = engine._retry_pending_joins("b", engine.key_of[("b", 3)], 51)
+    assert [(e.target_seq, e.source_seq) for e in applied] == [(1, 1), (0, 2), (2, 3)]
+    assert {e.query_arrival for e in applied} == {51} and seen_have == [(), (confirm[0],)]
+    assert engine._pending_joins == []
+
+    monkeypatch.setattr(SlamEngine, "_confirm_join", lambda self, *a, **k: ([], True))
+    engine._pending_joins = [_PendingJoin(join, engine.key_of[("a", 1)], engine.key_of[("b", 1)], 1e9, (confirm[0],))]
+    assert engine._retry_pending_joins("b", engine.key_of[("b", 3)], 52) == [] and engine._pending_joins == []
