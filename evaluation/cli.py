@@ -28,7 +28,7 @@ def register(app: typer.Typer) -> None:
         width: int = typer.Option(256, help="camera width, px"),
         height: int = typer.Option(144, help="camera height, px"),
         out: str = typer.Option("eval-out", help="output folder (grid.json, tables.md, recording.pkl)"),
-        recording: Optional[str] = typer.Option(None, help="reuse a recording.pkl instead of running the agents"),
+        recording: Optional[str] = typer.Option(None, help="reuse a recording.pkl instead of running the agents (its world, routes and frames; the other options are ignored)"),
     ) -> None:
         """Run each agent once per setting (with/without dynamic-object removal), replay every combination
         in-process (SLAM worker + scene-graph builder), print the tables."""
@@ -42,10 +42,16 @@ def register(app: typer.Typer) -> None:
         from evaluation.grid import run_grid, tables, to_json
 
         spec = eval_spec(world, seed, agents, frames, speed, blocks, width, height)
+        recordings = rec.load(recording) if recording else None
+        if recordings is not None:  # the recording's own world, routes and frames (not the flags' defaults)
+            from datasets.spec import parse_spec
+
+            spec = next(iter(recordings.values())).spec
+            frames = int(parse_spec(spec).options.get("frames", frames))
+            agents = len(next(iter(recordings.values())).agents)
         folder = Path(out)
         folder.mkdir(parents=True, exist_ok=True)
         console = Console(stderr=True)
-        recordings = rec.load(recording) if recording else None
         with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                       console=console) as bars:
             tasks: dict[str, int] = {}
