@@ -210,11 +210,11 @@ def _meeting_routes_at(g: nx.Graph, hub, n_agents, rng, drive_side, length, spee
             # agent 0 is there first, judged at full speed for both (a heuristic: both slow for corners; agent i
             # arriving first would only drive ahead of agent 0 on the shared route): on a long route the meeting
             # junction lies far along it, so agent i starts as much later as that needs
-            t_start = max(t_start, (s_base[j] - d_side[c]) / speed + stagger_s)
+            t_meet = max(t_start, (s_base[j] - d_side[c]) / speed + stagger_s)
             approach = nx.shortest_path(side, c, m, weight="length")
             path = approach + base[j + 1:]
             if len(set(path)) == len(path) and _arc_lengths(g, path)[-1] >= length:
-                found = path
+                found, t_start = path, t_meet
                 used |= set(approach[:-1])
                 break
         if found is None:
