@@ -1,6 +1,9 @@
-"""Generate the Python gRPC stubs from proto/ into urbansg/v1/ (run by the build: `make proto`)."""
+"""Generate the Python gRPC stubs from proto/ (``make proto`` into urbansg/v1/ of the checkout; the wheel build,
+setup.py, into its build folder, with the .proto files beside them). Imports nothing of the project, so the
+build can load it by path."""
 from __future__ import annotations
 
+import shutil
 import sys
 from pathlib import Path
 
@@ -8,18 +11,25 @@ REPO = Path(__file__).resolve().parents[1]
 PROTO_ROOT = REPO / "proto"
 
 
-def generate() -> list[Path]:
+def generate(out_root: Path = REPO, proto_root: Path = PROTO_ROOT, copy_protos: bool = False) -> list[Path]:
+    """Stubs of ``proto_root``/urbansg/v1/*.proto under ``out_root``/urbansg/v1 (and the .proto files, if asked)."""
     from grpc_tools import protoc
     import grpc_tools
 
-    protos = sorted(PROTO_ROOT.glob("urbansg/v1/*.proto"))
+    protos = sorted(Path(proto_root).glob("urbansg/v1/*.proto"))
+    if not protos:
+        raise SystemExit(f"no .proto files under {proto_root}/urbansg/v1")
+    out_dir = Path(out_root) / "urbansg" / "v1"
+    out_dir.mkdir(parents=True, exist_ok=True)
     include = Path(grpc_tools.__file__).parent / "_proto"
-    args = ["protoc", f"-I{PROTO_ROOT}", f"-I{include}", f"--python_out={REPO}", f"--pyi_out={REPO}",
-            f"--grpc_python_out={REPO}", *map(str, protos)]
+    args = ["protoc", f"-I{proto_root}", f"-I{include}", f"--python_out={out_root}", f"--pyi_out={out_root}",
+            f"--grpc_python_out={out_root}", *map(str, protos)]
     if protoc.main(args) != 0:
         raise SystemExit("protoc failed on " + ", ".join(p.name for p in protos))
-    out_dir = REPO / "urbansg" / "v1"
     (out_dir / "__init__.py").write_text('"""Generated from proto/urbansg/v1 by urbansg.protogen; do not edit."""\n')
+    if copy_protos:
+        for p in protos:
+            shutil.copy2(p, out_dir / p.name)
     return sorted(out_dir.glob("*_pb2*.py"))
 
 

@@ -1,0 +1,72 @@
+"""The wheel is complete (issue 15, "not installable"): built from a copy of the source tree that has no generated
+stubs, it carries the gRPC stubs, the .proto files, the migrations and the viewer assets; its metadata admits
+version ranges (no == pins; grpcio-tools is a build tool, not a runtime dependency); installed on its own, away from
+the checkout, `urbansg serve --help` runs and the stubs import."""
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import pytest
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
+
+REPO = Path(__file__).resolve().parents[1]
+SKIP = {".venv", ".git", "build", "dist", "__pycache__", ".pytest_cache", ".hypothesis", "demo-out"}
+
+
+def _ignore(folder: str, names: list[str]) -> list[str]:
+    """What a clean checkout does not have: the venv, build output, and the stubs `make proto` generates."""
+    generated = ["v1"] if Path(folder) == REPO / "urbansg" else []
+    return [n for n in names if n in SKIP or n.endswith(".egg-info") or n in generated]
+
+
+@pytest.fixture(scope="module")
+def wheel(tmp_path_factory) -> Path:
+    src = tmp_path_factory.mktemp("src") / "urbansg"
+    shutil.copytree(REPO, src, ignore=_ignore)
+    assert not (src / "urbansg" / "v1").exists()
+    out = tmp_path_factory.mktemp("wheel")
+    # the project's own venv provides setuptools and grpcio-tools (no build isolation: no downloads in the test)
+    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(out),
+                    str(src)], check=True, capture_output=True, text=True)
+    (path,) = out.glob("urbansg-*.whl")
+    return path
+
+
+def test_the_wheel_carries_stubs_protos_migrations_and_assets(wheel):
+    names = set(zipfile.ZipFile(wheel).namelist())
+    for proto in ("common", "ingest", "query", "transforms"):
+        assert {f"urbansg/v1/{proto}_pb2.py", f"urbansg/v1/{proto}_pb2_grpc.py", f"urbansg/v1/{proto}.proto"} <= names
+    assert "urbansg/v1/__init__.py" in names and "migrations/env.py" in names and "migrations/script.py.mako" in names
+    assert any(n.startswith("migrations/versions/") for n in names)
+    assert any(n.startswith("viz/") and n.endswith(".html") for n in names)
+
+
+def test_the_metadata_admits_ranges_and_needs_no_build_tools_at_run_time(wheel):
+    z = zipfile.ZipFile(wheel)
+    (meta,) = [n for n in z.namelist() if n.endswith(".dist-info/METADATA")]
+    requires = [line[len("Requires-Dist: "):] for line in z.read(meta).decode().splitlines()
+                if line.startswith("Requires-Dist: ")]
+    runtime = [r for r in requires if "extra ==" not in r]
+    assert runtime and not any("==" in r.split(";")[0] for r in requires), requires
+    assert not any(r.startswith("grpcio-tools") for r in runtime)
+
+
+def test_the_installed_wheel_runs_away_from_the_checkout(wheel, tmp_path):
+    target = tmp_path / "site"
+    subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target", str(target), str(wheel)],
+                   check=True, capture_output=True, text=True)
+    env = {**os.environ, "PYTHONPATH": str(target)}
+    code = ("import urbansg, urbansg.v1.ingest_pb2_grpc as g; from pathlib import Path; "
+            "print(Path(urbansg.__file__).parent.parent, hasattr(g, 'IngestServiceStub'))")
+    out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, check=True, capture_output=True,
+                         text=True).stdout.split()
+    assert Path(out[0]) == target and out[1] == "True"  # the wheel's code, not the checkout's
+    helped = subprocess.run([sys.executable, "-m", "urbansg.cli", "serve", "--help"], cwd=tmp_path, env=env,
+                            capture_output=True, text=True)
+    assert helped.returncode == 0 and "--listen" in helped.stdout, helped.stderr[-500:]
