@@ -114,7 +114,7 @@ def find_nodes(store, query: NodeQuery, embedder=None) -> FindResult:
             segment = store_queries.node_shape(conn, query.near_node, revision)
             if segment is None:
                 raise NotFoundError(f"near_node: no node {query.near_node} as of revision "
-                                    f"{current_revision(conn) if revision is None else revision}")
+                                    f"{current_revision(conn) if revision is None else revision}", field="near_node")
         search = store_queries.NodeSearch(
             revision, query.layer, query.label, None, query.box, query.near, query.radius, query.k, segment,
             query.node_distance if segment is not None else None, query.limit)
@@ -154,7 +154,7 @@ def node_history(store, node_id: int) -> NodeHistory:
     try:
         return store.node_history(node_id)
     except NotFoundError:
-        raise NotFoundError(f"node_id: no node {node_id}") from None
+        raise NotFoundError(f"node_id: no node {node_id}", field="node_id") from None
 
 
 def events_between(store, since_revision: int = 0, until_revision: int | None = None) -> list[GraphEvent]:

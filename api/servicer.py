@@ -7,11 +7,8 @@ import threading
 import grpc
 
 from api import queries, wire
-from api.text_embedding import TextModelUnavailable
 from ingest.auth import Authenticator
-from urbansg.errors import (
-    NotFoundError, OverloadedError, QueryFailedError, QueryTimeoutError, StoreError, UrbansgError, ValidationError,
-)
+from urbansg.errors import UrbansgError
 from urbansg.v1 import query_pb2, query_pb2_grpc
 
 log = logging.getLogger(__name__)
@@ -40,27 +37,14 @@ class QueryServicer(query_pb2_grpc.QueryServiceServicer):
                    "queries need a READ token (a '*name=token' entry of URBANSG_TOKENS); this token may only write")
 
     def _call(self, context, fn, *args, **kwargs):
-        """Run ``fn`` mapping the project's errors to status codes (the field named in trailing metadata)."""
+        """Run ``fn``, answering the project's errors with the status urbansg.errors gives them (the field in
+        trailing metadata)."""
         try:
             return fn(*args, **kwargs)
-        except ValidationError as exc:
-            _abort(context, grpc.StatusCode.INVALID_ARGUMENT, str(exc), exc.field)
-        except NotFoundError as exc:
-            field = str(exc).split(":", 1)[0] if str(exc).startswith("near_node:") else ""
-            _abort(context, grpc.StatusCode.NOT_FOUND, str(exc), field)
-        except TextModelUnavailable as exc:
-            _abort(context, grpc.StatusCode.FAILED_PRECONDITION, str(exc), "text")
-        except QueryTimeoutError as exc:
-            _abort(context, grpc.StatusCode.DEADLINE_EXCEEDED, str(exc), "timeout_s")
-        except QueryFailedError as exc:  # the user's SQL itself (refused, or failed on its own terms)
-            _abort(context, grpc.StatusCode.INVALID_ARGUMENT, str(exc), "sql")
-        except OverloadedError as exc:
-            _abort(context, grpc.StatusCode.RESOURCE_EXHAUSTED, str(exc))
-        except StoreError as exc:  # the database is unreachable or failing: a resend may work
-            log.warning("query failed in the store: %s", exc)
-            _abort(context, grpc.StatusCode.UNAVAILABLE, str(exc))
         except UrbansgError as exc:
-            _abort(context, grpc.StatusCode.FAILED_PRECONDITION, str(exc))
+            if exc.grpc_code == "UNAVAILABLE":
+                log.warning("query failed in the store: %s", exc)
+            _abort(context, getattr(grpc.StatusCode, exc.grpc_code), str(exc), exc.field)
 
     def FindNodes(self, request, context):
         self._authorise(context)

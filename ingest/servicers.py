@@ -19,9 +19,9 @@ from graph_store.store import Store
 from ingest import validate
 from ingest.auth import Authenticator, Principal
 from ingest.wire import limits_message, pose_revision_message
-from ingest.writer import IngestWriter, Overloaded, refused_for_its_data, store_refusal
+from ingest.writer import IngestWriter, refused_for_its_data, store_refusal
 from urbansg.config import IngestSettings
-from urbansg.errors import ValidationError
+from urbansg.errors import OverloadedError, UrbansgError, ValidationError
 from urbansg.v1 import ingest_pb2, ingest_pb2_grpc, transforms_pb2, transforms_pb2_grpc
 
 log = logging.getLogger(__name__)
@@ -48,13 +48,9 @@ class Answer:
                                     field=self.field, duplicate=self.duplicate)
 
 
-def answer_for_invalid(error: ValidationError) -> Answer:
-    code = grpc.StatusCode.INVALID_ARGUMENT
-    if error.too_large:
-        code = grpc.StatusCode.RESOURCE_EXHAUSTED
-    elif error.out_of_range:
-        code = grpc.StatusCode.OUT_OF_RANGE
-    return Answer(code, str(error), error.field)
+def answer_for(error: UrbansgError, hint: str = "") -> Answer:
+    """The answer to one of the project's errors: its status (urbansg.errors), message and field."""
+    return Answer(getattr(grpc.StatusCode, error.grpc_code), f"{error}{hint}", error.field)
 
 
 class IngestCore:
@@ -71,14 +67,14 @@ class IngestCore:
         try:
             record = self._record(request)
         except ValidationError as error:
-            return answer_for_invalid(error)
+            return answer_for(error)
         if not principal.may_write_as(record.agent_id):
             return Answer(grpc.StatusCode.PERMISSION_DENIED,
                           f"this token may not write as agent {record.agent_id!r}", _agent_field(request))
         try:
             return self.writer.submit(record)
-        except Overloaded as exc:
-            return Answer(grpc.StatusCode.RESOURCE_EXHAUSTED, f"{exc}; resend after a pause (ingest is idempotent)")
+        except OverloadedError as exc:
+            return answer_for(exc, "; resend after a pause (ingest is idempotent)")
 
     def _record(self, request):
         which = request.WhichOneof("payload")
@@ -97,7 +93,7 @@ class IngestCore:
             return Answer(grpc.StatusCode.DEADLINE_EXCEEDED,
                           f"not confirmed within {timeout:.1f} s; resend it (ingest is idempotent)")
         except ValidationError as error:  # the writer: the store refused this record's data
-            return answer_for_invalid(error)
+            return answer_for(error)
         except Exception as exc:  # noqa: BLE001 - the store failed; the client may retry
             log.error("write failed: %s", exc)
             return Answer(grpc.StatusCode.UNAVAILABLE, f"the store could not commit ({type(exc).__name__}); resend later")
@@ -126,7 +122,7 @@ class IngestServicer(ingest_pb2_grpc.IngestServiceServicer):
             agent_id = validate.check_agent_id(request.agent_id, "agent_id")
             description = validate.check_description(request.description, "description")
         except ValidationError as error:
-            _abort(context, answer_for_invalid(error))
+            _abort(context, answer_for(error))
         if not principal.may_write_as(agent_id):
             _abort(context, Answer(grpc.StatusCode.PERMISSION_DENIED,
                                    f"this token may not register agent {agent_id!r}", "agent_id"))
@@ -134,7 +130,7 @@ class IngestServicer(ingest_pb2_grpc.IngestServiceServicer):
             agent = self.store.register_agent(agent_id, description)
         except Exception as exc:  # noqa: BLE001 - mapped like an ingest write's failure
             if refused_for_its_data(exc):  # the id is validated: only the description is left
-                _abort(context, answer_for_invalid(store_refusal(exc, "description")))
+                _abort(context, answer_for(store_refusal(exc, "description")))
             log.error("registering agent %r failed: %s", agent_id, exc)
             _abort(context, Answer(grpc.StatusCode.UNAVAILABLE,
                                    f"the store could not register the agent ({type(exc).__name__}); retry later"))

@@ -22,14 +22,10 @@ import sqlalchemy as sa
 
 from graph_store.records import KeyframeRecord, WriteOutcome
 from graph_store.store import Store
-from urbansg.errors import ValidationError
+from urbansg.errors import OverloadedError, ValidationError
 
 log = logging.getLogger(__name__)
 IDLE_CHECKPOINT_S = 1.0  # checkpoint after this long without writes
-
-
-class Overloaded(Exception):
-    """The write queue stayed full; the caller should answer RESOURCE_EXHAUSTED."""
 
 
 # Driver errors that mean "this data does not fit" (SQLSTATE class 22 and its DuckDB counterparts, values Arrow
@@ -78,12 +74,12 @@ class IngestWriter:
     def submit(self, record) -> Future:
         """Queue one record; its future resolves to a WriteOutcome after commit."""
         if self._stopping.is_set():
-            raise Overloaded("the server is shutting down")
+            raise OverloadedError("the server is shutting down")
         future: Future = Future()
         try:
             self._queue.put((record, future), timeout=self.queue_wait_s)
         except queue.Full:
-            raise Overloaded(f"the write queue is full ({self._queue.maxsize} waiting); retry later") from None
+            raise OverloadedError(f"the write queue is full ({self._queue.maxsize} waiting); retry later") from None
         return future
 
     def stop(self, timeout: float = 30.0) -> None:

@@ -1,9 +1,17 @@
-"""One exception tree for the project; the wire layer maps these to gRPC status codes."""
+"""One exception tree for the project, and the one place that says which gRPC status each error is answered with.
+
+Every error carries ``grpc_code`` (the name of a ``grpc.StatusCode``; a name, so this ground-floor module imports no
+grpc) and ``field`` (the request field it is about, "" when none). The servicers answer
+``getattr(grpc.StatusCode, exc.grpc_code)`` with ``str(exc)`` and ``exc.field``; nothing reads the message text to
+choose a code."""
 from __future__ import annotations
 
 
 class UrbansgError(Exception):
     """Base of every error this project raises on purpose."""
+
+    grpc_code = "FAILED_PRECONDITION"
+    field = ""
 
 
 class ValidationError(UrbansgError):
@@ -15,13 +23,22 @@ class ValidationError(UrbansgError):
         self.too_large = too_large
         self.out_of_range = out_of_range
 
+    @property
+    def grpc_code(self) -> str:
+        return "RESOURCE_EXHAUSTED" if self.too_large else "OUT_OF_RANGE" if self.out_of_range else "INVALID_ARGUMENT"
+
 
 class StoreError(UrbansgError):
     """The store refused or failed an operation."""
 
+    grpc_code = "UNAVAILABLE"  # the database is unreachable or failing: a resend may work
+
 
 class QueryFailedError(StoreError):
     """A user's query failed because of its own text (syntax, unknown column, division by zero)."""
+
+    grpc_code = "INVALID_ARGUMENT"
+    field = "sql"
 
 
 class SqlRefusedError(QueryFailedError):
@@ -31,9 +48,14 @@ class SqlRefusedError(QueryFailedError):
 class QueryTimeoutError(StoreError):
     """A user's query ran past its statement timeout."""
 
+    grpc_code = "DEADLINE_EXCEEDED"
+    field = "timeout_s"
+
 
 class OverloadedError(UrbansgError):
     """Capacity is used up right now; the same request may succeed after a pause."""
+
+    grpc_code = "RESOURCE_EXHAUSTED"
 
 
 class StoreLockedError(StoreError):
@@ -51,10 +73,25 @@ class SchemaVersionError(StoreError):
 class ConflictError(StoreError):
     """A different payload already exists under the same idempotency key."""
 
+    grpc_code = "ALREADY_EXISTS"
+
 
 class NotFoundError(StoreError):
-    """A referenced entity (agent, keyframe, node) does not exist."""
+    """A referenced entity (agent, keyframe, node) does not exist; ``field``: the request field that named it."""
+
+    grpc_code = "NOT_FOUND"
+
+    def __init__(self, message: str, field: str = ""):
+        super().__init__(message)
+        self.field = field
 
 
 class InvariantError(StoreError):
     """A write would break a store invariant (overlapping versions, append-only log)."""
+
+
+class ModelUnavailableError(UrbansgError):
+    """A model the request needs is not installed (the open-vocabulary text filter without its weights)."""
+
+    grpc_code = "FAILED_PRECONDITION"
+    field = "text"
