@@ -23,6 +23,7 @@ from urllib.parse import quote
 
 import numpy as np
 
+from urbansg.errors import RunFailedError, ValidationError
 from urbansg.procs import free_port, wait_healthy
 
 
@@ -83,7 +84,7 @@ def run_demo(config: DemoConfig = DemoConfig()) -> dict:
     started = time.monotonic()
     sim = build_simulation(spec, cameras=0)  # the same world and routes the agents simulate (cameras do not matter)
     if sim.n_agents < config.agents:
-        raise SystemExit(f"the simulation has {sim.n_agents} agents, {config.agents} requested")
+        raise ValidationError("agents", f"the simulation has {sim.n_agents} agents, {config.agents} requested")
     export_ground_truth(sim, out)
     upgrade_to_head(db_url)
     agent_ids = [sim.agent_id(i) for i in range(config.agents)]
@@ -104,8 +105,12 @@ def run_demo(config: DemoConfig = DemoConfig()) -> dict:
     try:
         wait_healthy(address, server, timeout_s=60)
         console.print(f"[bold]urbansg demo[/]: server on {address} ({db_url}); {config.agents} agents on {spec}")
-        keyframes = _run_agents(config, spec, address, tokens, time_offset, out, server_log, console)
-        settled = _settle(address, reader, sum(keyframes.values()), server_log, config.settle_timeout_s, console)
+        progress = ServerProgress(address, reader)
+        try:
+            keyframes = _run_agents(config, spec, address, tokens, time_offset, out, progress, console)
+            settled = _settle(address, reader, sum(keyframes.values()), progress, config.settle_timeout_s, console)
+        finally:
+            progress.close()
     finally:
         server.send_signal(signal.SIGTERM)
         try:
@@ -129,7 +134,7 @@ _FRAMES = re.compile(r"\|\s*(\d+)/(\d+)")
 
 
 def _run_agents(config: DemoConfig, spec: str, address: str, tokens: dict, time_offset: float, out: Path,
-                server_log: Path, console) -> dict[str, int]:
+                progress: "ServerProgress", console) -> dict[str, int]:
     """Launch one ``urbansg agent`` process per agent (staggered), show live progress; returns keyframes per agent."""
     from rich.live import Live
 
@@ -137,7 +142,7 @@ def _run_agents(config: DemoConfig, spec: str, address: str, tokens: dict, time_
     pending = list(enumerate(tokens.items()))
     t0 = time.monotonic()
     try:
-        _drive(config, spec, address, tokens, time_offset, out, server_log, procs, pending, t0, console, Live)
+        _drive(config, spec, address, tokens, time_offset, out, progress, procs, pending, t0, console, Live)
     finally:  # interrupted: no agent outlives the demo
         for proc, _, _ in procs.values():
             if proc.poll() is None:
@@ -152,11 +157,11 @@ def _run_agents(config: DemoConfig, spec: str, address: str, tokens: dict, time_
         else:
             counts[agent] = int(match.group(1))
     if failures:
-        raise SystemExit("agents failed:\n" + "\n".join(failures))
+        raise RunFailedError("agents failed:\n" + "\n".join(failures))
     return counts
 
 
-def _drive(config, spec, address, tokens, time_offset, out, server_log, procs, pending, t0, console, Live) -> None:
+def _drive(config, spec, address, tokens, time_offset, out, progress, procs, pending, t0, console, Live) -> None:
     with Live(console=console, refresh_per_second=2, transient=False) as live:
         while pending or any(p.poll() is None for p, _, _ in procs.values()):
             if pending and time.monotonic() - t0 >= pending[0][0] * config.launch_stagger_s:
@@ -167,25 +172,53 @@ def _drive(config, spec, address, tokens, time_offset, out, server_log, procs, p
                      "--agent-index", str(i), "--dataset", spec, "--time-offset", repr(time_offset)],
                     env={**os.environ, **config.extra_env, "URBANSG_AGENT_TOKEN": token},
                     stdout=open(stdout, "w"), stderr=open(stderr, "w")), stdout, stderr)
-            live.update(_progress_table(procs, tokens, config.frames, server_log, time.monotonic() - t0))
+            live.update(_progress_table(procs, tokens, config.frames, progress.read(), time.monotonic() - t0))
             time.sleep(0.5)
-        live.update(_progress_table(procs, tokens, config.frames, server_log, time.monotonic() - t0))
+        live.update(_progress_table(procs, tokens, config.frames, progress.read(), time.monotonic() - t0))
 
 
-def _server_progress(server_log: Path) -> dict:
-    """Loop closures, revisions and scene-graph events as the server logs them (display only)."""
-    text = server_log.read_text(errors="replace") if server_log.exists() else ""
-    revisions = re.findall(r"published revision (\d+): consumed arrival (\d+) \((\d+) loop edges\)", text)
-    events: dict[str, int] = {}
-    for found in re.findall(r"scene graph: revisions .*?, events (\{.*?\})", text):
-        for kind, n in re.findall(r"'(\w+)': (\d+)", found):
-            events[kind] = events.get(kind, 0) + int(n)
-    return {"revision": int(revisions[-1][0]) if revisions else 0,
-            "consumed": int(revisions[-1][1]) if revisions else 0,
-            "loops": sum(int(r[2]) for r in revisions), "events": events}
+class ServerProgress:
+    """What the server has done, read from its store through the query API (the demo's READ token): pose
+    revisions, keyframes the SLAM worker placed, loop closures, scene-graph events, and how far the builder is.
+    Read at most every ``every_s`` (the display refreshes faster); a failed read keeps the last answer."""
+
+    SQL = ("SELECT (SELECT coalesce(max(revision), 0) FROM pose_revisions) AS revision, "
+           "(SELECT count(*) FROM slam_keyframes) AS placed, (SELECT count(*) FROM slam_loop_edges) AS loops, "
+           "(SELECT count(*) FROM graph_events WHERE kind = 'create') AS created, "
+           "(SELECT count(*) FROM graph_events WHERE kind = 'merge') AS merges, "
+           "(SELECT count(*) FROM graph_events WHERE kind = 'split') AS splits, "
+           "(SELECT coalesce(max(obs_id), 0) FROM observations) AS last_obs, "
+           "(SELECT coalesce(max(pose_revision), 0) FROM scene_builder_progress) AS builder_revision, "
+           "(SELECT coalesce(max(last_obs_id), 0) FROM scene_builder_progress) AS builder_obs")
+
+    def __init__(self, address: str, token: str, every_s: float = 2.0):
+        from api.client import QueryClient
+
+        self.client = QueryClient(address, token, timeout_s=10.0)
+        self.every_s = every_s
+        self._last: dict = {k: 0 for k in ("revision", "placed", "loops", "created", "merges", "splits", "last_obs",
+                                           "builder_revision", "builder_obs")}
+        self._read_at = -1e9
+
+    def read(self, fresh: bool = False) -> dict:
+        if fresh or time.monotonic() - self._read_at >= self.every_s:
+            self._read_at = time.monotonic()
+            try:
+                result = self.client.sql(self.SQL, max_rows=1, timeout_s=5.0)
+                self._last = {c: int(v) for c, v in zip(result.columns, result.rows[0])}
+            except Exception:  # noqa: BLE001 - the display only; the next read tries again
+                pass
+        return dict(self._last)
+
+    def close(self) -> None:
+        self.client.close()
+
+    def builder_caught_up(self) -> bool:
+        p = self.read(fresh=True)
+        return p["builder_revision"] >= p["revision"] and p["builder_obs"] >= p["last_obs"]
 
 
-def _progress_table(procs, tokens, frames: int, server_log: Path, elapsed: float):
+def _progress_table(procs, tokens, frames: int, s: dict, elapsed: float):
     from rich.table import Table
 
     table = Table(title=f"urbansg demo - {elapsed:.0f} s", title_justify="left")
@@ -200,18 +233,17 @@ def _progress_table(procs, tokens, frames: int, server_log: Path, elapsed: float
         kf, fr = _KF.findall(text), _FRAMES.findall(text)
         state = "driving" if proc.poll() is None else ("done" if proc.returncode == 0 else f"exit {proc.returncode}")
         table.add_row(agent, f"{fr[-1][0] if fr else 0}/{frames}", kf[-1] if kf else "0", state)
-    s = _server_progress(server_log)
-    ev = s["events"]
-    table.caption = (f"server: {s['consumed']} keyframes placed, pose-graph revision {s['revision']}, "
-                     f"{s['loops']} loop closures; scene graph: {ev.get('create', 0)} nodes created, "
-                     f"{ev.get('merge', 0)} merges, {ev.get('split', 0)} splits")
+    table.caption = (f"server: {s['placed']} keyframes placed, pose-graph revision {s['revision']}, "
+                     f"{s['loops']} loop closures; scene graph: {s['created']} nodes created, "
+                     f"{s['merges']} merges, {s['splits']} splits")
     return table
 
 
 # -- waiting for the graph to settle ---------------------------------------------------------------
-def _settle(address: str, token: str, n_keyframes: int, server_log: Path, timeout_s: float, console) -> dict:
-    """Follow the transforms stream until the SLAM worker has placed every keyframe, then wait until the
-    builder's log is quiet (it logs every revision it writes); the store check after the stop is final."""
+def _settle(address: str, token: str, n_keyframes: int, progress: ServerProgress, timeout_s: float, console) -> dict:
+    """Follow the transforms stream until the SLAM worker has placed every keyframe, then wait until the builder
+    has consumed every pose revision and observation (its progress row in the store); the store check after the
+    stop is final."""
     import grpc
 
     from ingest.client import channel_for
@@ -241,14 +273,8 @@ def _settle(address: str, token: str, n_keyframes: int, server_log: Path, timeou
         channel.close()
     slam_s = time.monotonic() - t0
     with console.status("waiting for the scene-graph builder"):
-        last, quiet_since, deadline = None, time.monotonic(), time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            text = server_log.read_text(errors="replace")
-            size = text.count("scene graph: revisions") + text.count("published revision")
-            if size != last:
-                last, quiet_since = size, time.monotonic()
-            elif time.monotonic() - quiet_since > 5.0:  # the builder polls every second
-                break
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline and not progress.builder_caught_up():
             time.sleep(0.5)
     return {"keyframes_placed": len(placed), "keyframes_sent": n_keyframes, "slam_wait_s": slam_s,
             "builder_wait_s": time.monotonic() - t0 - slam_s}

@@ -95,3 +95,9 @@ class ModelUnavailableError(UrbansgError):
 
     grpc_code = "FAILED_PRECONDITION"
     field = "text"
+
+
+class RunFailedError(UrbansgError):
+    """A run a command started (the demo's server or agents) failed; the message says which and how."""
+
+    grpc_code = "INTERNAL"
