@@ -42,11 +42,12 @@ def batch(agent: str, seq: int, statics=(), dynamics=()) -> ObservationBatchReco
                                   hashlib.sha256(f"{agent}/{seq}/{n}".encode()).hexdigest())
 
 
-def publish(store, poses: dict, cause: str = "test", loops=()) -> int:
-    """A pose revision (a delta) with its loop closures, as the SLAM worker commits it."""
+def publish(store, poses: dict, cause: str = "test", loops=(), maps: dict | None = None) -> int:
+    """A pose revision (a delta) with its loop closures, as the SLAM worker commits it; every agent is in its own
+    map unless ``maps`` (agent -> map id) says otherwise (a join)."""
     agents = sorted({a for a, _ in poses})
     return slam_tables.commit_slam_batch(
-        store, cause, [AgentTransformRecord(a, f"map-{a}", np.eye(4)) for a in agents],
+        store, cause, [AgentTransformRecord(a, (maps or {}).get(a, f"map-{a}"), np.eye(4)) for a in agents],
         [KeyframePoseRecord(a, s, T) for (a, s), T in sorted(poses.items())], {}, [], list(loops))
 
 
@@ -143,7 +144,7 @@ def simulated_city(store, blocks=(4, 4), block_size: float = 90.0, n_agents: int
     builder.step()
     r1 = store.current_graph_revision()
     loops = _loop_closures(true)
-    p2 = publish(store, true, "map_join", loops)
+    p2 = publish(store, true, "map_join", loops, maps={a: "map-agent0" for a, _ in true})
     builder.step()
     return {"r1": r1, "r2": store.current_graph_revision(), "p1": p1, "p2": p2, "true": true,
             "unjoined": unjoined, "loops": loops, "world": world}
