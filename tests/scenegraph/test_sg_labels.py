@@ -46,11 +46,23 @@ def test_every_simulator_synonym_is_canonicalised():
             assert (got.cls if got else None) == expected[kind], (kind, word)
 
 
-def test_no_conflict_with_the_agent_vocabulary():
-    """Words both tables know must mean the same class (agent/vocabulary.py labels points on the agent)."""
-    vocabulary = pytest.importorskip("agent.vocabulary")
-    for kind, (role, _, words) in vocabulary.KINDS.items():
-        for word in words:
+def test_the_agent_and_the_server_read_one_vocabulary():
+    """Every word the agent makes an object or a track of is one the server keeps, with the same class and layer
+    (before, two tables disagreed on 28 words: "bicycle" and "bike" were tracked by the agent and dropped by the
+    server; now neither side makes a cyclist of a bicycle alone); words that only label points (buildings) make no
+    object on either side."""
+    from agent.vocabulary import SEMANTIC_CLASS, Role, kind_of, role_of
+    from urbansg.vocabulary import CLASSES as ALL
+
+    assert set(SEMANTIC_CLASS) == set(ALL)  # every class has its points' SemanticKITTI class
+    for cls, (layer, words) in ALL.items():
+        for word in (cls, *words):
             got = canonical_label(word)
-            if got is not None:
-                assert (got.cls, got.layer) == (kind, role.value), word
+            if layer == "other":
+                assert got is None and role_of(word) is Role.OTHER, word
+            else:
+                assert got == (cls, layer) and kind_of(word) == cls and role_of(word).value == layer, word
+    for word, (kind, role) in {"bicycle": (None, Role.OTHER), "bike": (None, Role.OTHER),
+                               "house": ("building", Role.OTHER), "traffic lights": ("traffic light", Role.STATIC),
+                               "bike riders": ("cyclist", Role.DYNAMIC)}.items():
+        assert (kind_of(word), role_of(word)) == (kind, role), word
