@@ -1,0 +1,61 @@
+"""The layers (docs/ARCHITECTURE.md), enforced: the ground floor imports nothing of the project; the algorithms load
+no gRPC, no SQL and no store when imported (checked in a fresh interpreter, so transitive imports count); SQL lives in
+graph_store/ and migrations/, except in the modules listed below, which are known debts (issue 15) - the list may
+only shrink: a new module that imports a database library fails here."""
+from __future__ import annotations
+
+import ast
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+PROJECT = {"urbansg", "ingest", "slam", "graph_store", "api", "migrations", "sim", "datasets", "agent", "lidar",
+           "scenegraph", "viz", "evaluation"}
+GROUND_FLOOR = ["urbansg/errors.py", "urbansg/vocabulary.py", "urbansg/config.py", "urbansg/geometry.py",
+                "graph_store/records.py"]
+ALGORITHMS = ["lidar.registration", "lidar.degeneracy", "scenegraph.fusion", "scenegraph.roads", "scenegraph.tracks",
+              "scenegraph.identity", "scenegraph.maplayer", "scenegraph.evaluate", "slam.scancontext",
+              "slam.verification", "slam.posegraph", "slam.engine", "agent.odometry", "agent.projection",
+              "agent.tracking", "agent.pipeline", "sim.run"]
+HEAVY = ("grpc", "sqlalchemy", "duckdb", "psycopg", "alembic", "graph_store.store", "ingest", "api")
+SQL_OUTSIDE_THE_STORE = {"evaluation/grid.py", "evaluation/report.py", "ingest/writer.py", "slam/export.py",
+                         "urbansg/demo.py", "viz/cli.py", "viz/render.py", "viz/viewer.py"}
+
+
+def _imports(path: Path) -> set[str]:
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            out |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            out.add(node.module)
+    return out
+
+
+@pytest.mark.parametrize("module", GROUND_FLOOR)
+def test_the_ground_floor_imports_nothing_of_the_project(module):
+    assert not {m for m in _imports(REPO / module) if m.split(".")[0] in PROJECT}
+
+
+def test_the_algorithms_load_no_wire_no_sql_and_no_store():
+    code = ("import importlib, sys\n"
+            f"for m in {ALGORITHMS!r}:\n"
+            "    importlib.import_module(m)\n"
+            f"print(sorted(h for h in {HEAVY!r} if h in sys.modules))")
+    loaded = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, check=True)
+    assert loaded.stdout.strip() == "[]", loaded.stdout
+
+
+def test_sql_stays_in_the_store_except_the_known_debts():
+    users = set()
+    for path in REPO.glob("*/**/*.py"):
+        rel = path.relative_to(REPO)
+        if rel.parts[0] not in PROJECT or rel.parts[0] in ("graph_store", "migrations") or rel.parts[:2] == ("urbansg", "v1"):
+            continue
+        if any(m.split(".")[0] in ("sqlalchemy", "duckdb", "psycopg") for m in _imports(path)):
+            users.add(rel.as_posix())
+    assert users == SQL_OUTSIDE_THE_STORE, (f"new: {sorted(users - SQL_OUTSIDE_THE_STORE)}; "
+                                            f"gone (remove from the list): {sorted(SQL_OUTSIDE_THE_STORE - users)}")
