@@ -11,6 +11,7 @@ this machine. The load average is recorded: the machines are shared.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import statistics
 import tempfile
@@ -35,7 +36,7 @@ def main(argv=None) -> dict:
     for _ in range(args.repeats):
         with tempfile.TemporaryDirectory(prefix="urbansg-bench-demo-") as tmp:
             t0 = time.perf_counter()
-            report = run_demo(DemoConfig(**{**config.__dict__, "out": args.out or tmp}))
+            report = run_demo(dataclasses.replace(config, out=args.out or tmp))
             walls.append(time.perf_counter() - t0)
             streams.append(float(report["timing"]["wall_s"]))
         load.append(os.getloadavg()[0])

@@ -71,10 +71,14 @@ class GroundTruth:
     keyframe_stamps: dict = field(default_factory=dict)  # (agent_id, seq) -> simulator (source) stamp
 
 
+def _gt_objects(world, class_of: dict) -> tuple[GtObject, ...]:
+    return tuple(GtObject(int(o.id), class_of[o.kind], GroundBox(tuple(map(float, o.center)), tuple(map(float, o.size)),
+                                                                 float(o.yaw)))
+                 for o in world.objects if o.kind in class_of)
+
+
 def static_objects(world) -> tuple[GtObject, ...]:
-    return tuple(GtObject(int(o.id), SIM_KIND_TO_CLASS[o.kind], GroundBox(tuple(map(float, o.center)),
-                                                                          tuple(map(float, o.size)), float(o.yaw)))
-                 for o in world.objects if o.kind in SIM_KIND_TO_CLASS)
+    return _gt_objects(world, SIM_KIND_TO_CLASS)
 
 
 JUDGED_KINDS = ("tree", "traffic_sign", "traffic_light", "pole")  # street furniture a merge/split is judged on
@@ -83,9 +87,7 @@ JUDGED_KINDS = ("tree", "traffic_sign", "traffic_light", "pole")  # street furni
 def furniture(world) -> tuple[GtObject, ...]:
     """Every static object a fused node can be made of (the evaluated classes and poles, which are fused and
     voted but not scored), for judging merges and splits: a merge of two views of one pole is right."""
-    return tuple(GtObject(int(o.id), o.kind, GroundBox(tuple(map(float, o.center)), tuple(map(float, o.size)),
-                                                       float(o.yaw)))
-                 for o in world.objects if o.kind in JUDGED_KINDS)
+    return _gt_objects(world, {k: k for k in JUDGED_KINDS})
 
 
 def visible_objects(caster, objects, sensor_xyz: np.ndarray, max_range_m: float = 30.0) -> set[int]:

@@ -4,8 +4,9 @@ only on enough evidence.
 
 Definition (independent of observation order): the link graph has an edge between two observations of one
 map (``maps``: keyframes whose relative pose is known; keyframes of maps not yet joined are in frames unknown to
-each other, so their observations never link) and the same canonical class when overlap volume / smaller box volume >= ``overlap_threshold`` or their ground-plane
-centres are within the class's ``link_distance_m``, and between two classes of one ``confusable`` group when
+each other, so their observations never link) and the same canonical class when overlap volume / smaller box
+volume >= ``overlap_threshold`` or their ground-plane centres are within the class's ``link_distance_m``, and
+between two classes of one ``confusable`` group when
 the overlap is >= ``cross_class_overlap`` of the smaller box (boxes in the world through their keyframe's
 current pose; see ``scenegraph.boxes``). Objects = connected components of that graph (chains are allowed:
 A-B and B-C linked make one object even if A and C do not). Per object: class = score-weighted vote; box =

@@ -1,7 +1,7 @@
 """Spinning multi-beam LiDAR by ray casting. Default: Velodyne HDL-32E-like.
 
 By default the sweep is taken at one instant. With ``rolling=True`` it is taken as a spinning sensor takes it:
-azimuth column j fires at fraction j / azimuth_steps of the sweep period, from the sensor pose at that moment
+azimuth column j fires at fraction (j + 1) / azimuth_steps of the sweep period, from the sensor pose at that moment
 (interpolated between the poses at the sweep's start and end), and its points are reported in the sensor frame
 of that moment, without motion compensation, as a driver does. That is the motion distortion real LiDAR
 odometry without deskewing lives with (up to 0.8 m at 8 m/s, and the yaw turned in 0.1 s in a corner).

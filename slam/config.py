@@ -42,7 +42,7 @@ class SlamConfig(BaseModel):
     join_confirm_spacing: float = Field(6.0, description="travel (m) between the keyframes that confirm a map join")
     join_confirm_t: float = Field(1.0, description="a confirming match must land within this (m) of the joining loop's prediction")
     join_confirm_r: float = Field(2.0, description="... and within this (deg)")
-    join_pending_m: float = Field(30.0, description="a verified join that is not yet confirmed is retried as new keyframes arrive, until the query agent drove this much further (m)")
+    join_pending_m: float = Field(30.0, description="a verified join that is not yet confirmed is retried as new keyframes arrive, until the query agent drove this much further (m); the confirmations of its tries add up")
     join_confirm_max_dist: float = Field(10.0, description="a confirming keyframe's predicted position must be this close (m) to a keyframe of the other map")
     verify_threads: int = Field(1, description="small_gicp alignment threads (1 keeps results bit-for-bit reproducible)")
     verify_max_iterations: int = Field(20, description="GICP iterations per stage (wrong places rarely converge)")

@@ -473,6 +473,4 @@ class _PendingJoin:
 
 
 def _with_joined(edge: LoopEdge, joined: bool) -> LoopEdge:
-    from dataclasses import replace
-
     return replace(edge, joined=joined)

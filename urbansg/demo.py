@@ -17,6 +17,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 from urllib.parse import quote
@@ -182,32 +183,37 @@ class ServerProgress:
     revisions, keyframes the SLAM worker placed, loop closures, scene-graph events, and how far the builder is.
     Read at most every ``every_s`` (the display refreshes faster); a failed read keeps the last answer."""
 
-    SQL = ("SELECT (SELECT coalesce(max(revision), 0) FROM pose_revisions) AS revision, "
-           "(SELECT count(*) FROM slam_keyframes) AS placed, (SELECT count(*) FROM slam_loop_edges) AS loops, "
-           "(SELECT count(*) FROM graph_events WHERE kind = 'create') AS created, "
-           "(SELECT count(*) FROM graph_events WHERE kind = 'merge') AS merges, "
-           "(SELECT count(*) FROM graph_events WHERE kind = 'split') AS splits, "
-           "(SELECT coalesce(max(obs_id), 0) FROM observations) AS last_obs, "
-           "(SELECT coalesce(max(pose_revision), 0) FROM scene_builder_progress) AS builder_revision, "
-           "(SELECT coalesce(max(last_obs_id), 0) FROM scene_builder_progress) AS builder_obs")
+    COLUMNS = {
+        "revision": "SELECT coalesce(max(revision), 0) FROM pose_revisions",
+        "placed": "SELECT count(*) FROM slam_keyframes",
+        "loops": "SELECT count(*) FROM slam_loop_edges",
+        "created": "SELECT count(*) FROM graph_events WHERE kind = 'create'",
+        "merges": "SELECT count(*) FROM graph_events WHERE kind = 'merge'",
+        "splits": "SELECT count(*) FROM graph_events WHERE kind = 'split'",
+        "last_obs": "SELECT coalesce(max(obs_id), 0) FROM observations",
+        "builder_revision": "SELECT coalesce(max(pose_revision), 0) FROM scene_builder_progress",
+        "builder_obs": "SELECT coalesce(max(last_obs_id), 0) FROM scene_builder_progress",
+    }
+    SQL = "SELECT " + ", ".join(f"({query}) AS {name}" for name, query in COLUMNS.items())
 
     def __init__(self, address: str, token: str, every_s: float = 2.0):
         from api.client import QueryClient
 
         self.client = QueryClient(address, token, timeout_s=10.0)
         self.every_s = every_s
-        self._last: dict = {k: 0 for k in ("revision", "placed", "loops", "created", "merges", "splits", "last_obs",
-                                           "builder_revision", "builder_obs")}
+        self._last: dict = dict.fromkeys(self.COLUMNS, 0)
         self._read_at = -1e9
 
-    def read(self, fresh: bool = False) -> dict:
+    def read(self, fresh: bool = False) -> dict | None:
+        """The newest figures (the last ones if this read failed; None when a ``fresh`` read failed)."""
         if fresh or time.monotonic() - self._read_at >= self.every_s:
             self._read_at = time.monotonic()
             try:
                 result = self.client.sql(self.SQL, max_rows=1, timeout_s=5.0)
                 self._last = {c: int(v) for c, v in zip(result.columns, result.rows[0])}
-            except Exception:  # noqa: BLE001 - the display only; the next read tries again
-                pass
+            except Exception:  # noqa: BLE001 - the next read tries again
+                if fresh:
+                    return None
         return dict(self._last)
 
     def close(self) -> None:
@@ -215,7 +221,7 @@ class ServerProgress:
 
     def builder_caught_up(self) -> bool:
         p = self.read(fresh=True)
-        return p["builder_revision"] >= p["revision"] and p["builder_obs"] >= p["last_obs"]
+        return p is not None and p["builder_revision"] >= p["revision"] and p["builder_obs"] >= p["last_obs"]
 
 
 def _progress_table(procs, tokens, frames: int, s: dict, elapsed: float):
@@ -359,11 +365,9 @@ def _judge_events(store, gt, sim) -> dict:
 def _roads(store) -> dict:
     """The road layer's roads: how many, their driven length, by kind (between intersections, dead end, ...)."""
     roads = [n for n in store.nodes_as_of(None, layer="road") if n.kind == "road"]
-    kinds: dict[str, int] = {}
-    for n in roads:
-        kinds[n.attributes.get("kind", "")] = kinds.get(n.attributes.get("kind", ""), 0) + 1
+    kinds = Counter(n.attributes.get("kind", "") for n in roads)
     return {"count": len(roads), "length_m": round(sum(float(n.attributes.get("length_m", 0.0)) for n in roads), 1),
-            "by_kind": kinds}
+            "by_kind": dict(kinds)}
 
 
 def _judged(doc: dict, kind: str) -> str:
