@@ -6,7 +6,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from agent.config import KeyframeConfig
-from agent.geometry import inverse, rotation_angle, translation_norm
+from urbansg.geometry import inverse, rotation_angle, translation_norm
 
 
 @dataclass(frozen=True)

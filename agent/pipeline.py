@@ -18,7 +18,6 @@ import numpy as np
 
 from agent.config import AgentConfig
 from agent.detectors.base import Detector
-from agent.geometry import inverse
 from agent.keyframes import Keyframe, KeyframeSelector
 from agent.odometry import LidarOdometry, OdometryResult
 from agent.preprocess import PreprocessedScan, preprocess
@@ -27,6 +26,7 @@ from agent.sink import DynamicSighting, Sink
 from agent.tracking import ByteTracker, rotation_homography
 from agent.vocabulary import Role, role_of, semantic_class_of
 from datasets.base import Frame
+from urbansg.geometry import inverse
 
 
 @dataclass(frozen=True)

@@ -13,11 +13,11 @@ from typing import Sequence
 
 import numpy as np
 
-from agent.geometry import yaw_quaternion
 from agent.keyframes import Keyframe
 from agent.projection import ObjectObservation
 from agent.sink import DynamicSighting
 from ingest.client import AgentClient
+from urbansg.geometry import yaw_quaternion
 from urbansg.v1 import common_pb2, ingest_pb2
 
 MAX_LABEL_CHARS = 200

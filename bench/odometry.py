@@ -26,9 +26,9 @@ import numpy as np
 
 from agent.config import OdometryConfig, PreprocessConfig
 from agent.evaluation import endpoint_drift
-from agent.geometry import inverse
 from agent.odometry import LidarOdometry
 from agent.preprocess import preprocess
+from urbansg.geometry import inverse
 
 DATA = Path(os.environ.get("URBANSG_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
 OXFORD_OSM = DATA / "osm" / "oxford_2015.osm"

@@ -19,7 +19,7 @@ from slam import scancontext as sc
 from slam.candidates import ScanContextIndex
 from slam.config import SlamConfig
 from slam.posegraph import PoseGraph
-from slam.simdata import yaw_pose
+from urbansg.geometry import pose_from_xy_yaw
 
 
 def _stats(samples) -> tuple[float, float]:
@@ -73,12 +73,12 @@ def synthetic_graph(n: int, rng, config: SlamConfig) -> tuple[PoseGraph, list[in
     for key in range(n):
         agent = key % 3
         if agent not in last:
-            T = yaw_pose(100.0 * agent, 0.0, 0.5 * agent)
+            T = pose_from_xy_yaw(100.0 * agent, 0.0, 0.5 * agent)
             graph.add_pose(key, T)
             if agent == 0:
                 graph.add_prior(key, T)
         else:
-            step = yaw_pose(2.0, 0.0, rng.normal(0, 0.02))
+            step = pose_from_xy_yaw(2.0, 0.0, rng.normal(0, 0.02))
             T = truth[last[agent]] @ step
             graph.add_pose(key, T)
             graph.add_between("odometry", last[agent], key, step)
@@ -102,7 +102,7 @@ def bench_optimisation(n: int, rng, config: SlamConfig) -> dict:
     def add(loop: bool):
         nonlocal key
         agent = key % 3
-        step = yaw_pose(2.0, 0.0, rng.normal(0, 0.02))
+        step = pose_from_xy_yaw(2.0, 0.0, rng.normal(0, 0.02))
         T = truth[last[agent]] @ step
         truth[key] = T
         t0 = time.perf_counter()

@@ -20,6 +20,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from datasets.base import CameraFrame, CameraIntrinsics, DatasetError, Frame
+from urbansg.geometry import pose_from_xy_yaw
 
 HDL32E_ELEVATIONS = np.array([-0.1862, -0.1628, -0.1396, -0.1164, -0.0930, -0.0698, -0.0466, -0.0232, 0.0, 0.0232,
                               0.0466, 0.0698, 0.0930, 0.1164, 0.1396, 0.1628, 0.1862, 0.2094, 0.2327, 0.2560, 0.2793,
@@ -78,11 +79,8 @@ def interpolate_se2(stamps: np.ndarray, poses: np.ndarray, t: int) -> np.ndarray
     if t < stamps[0] or t > stamps[-1]:
         return None
     yaw = np.unwrap(np.arctan2(poses[:, 1, 0], poses[:, 0, 0]))
-    T = np.eye(4)
-    c, s = np.cos(np.interp(t, stamps, yaw)), np.sin(np.interp(t, stamps, yaw))
-    T[:2, :2] = [[c, -s], [s, c]]
-    T[:3, 3] = [np.interp(t, stamps, poses[:, k, 3]) for k in range(3)]
-    return T
+    x, y, z = (float(np.interp(t, stamps, poses[:, k, 3])) for k in range(3))
+    return pose_from_xy_yaw(x, y, float(np.interp(t, stamps, yaw)), z)
 
 
 def read_extrinsics(root: Path, sensor: str) -> np.ndarray:

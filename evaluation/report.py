@@ -27,7 +27,8 @@ from scenegraph.boxes import GroundBox
 from scenegraph.config import EvalParams, TrackParams
 from scenegraph.evaluate import (TRACK_FOLLOW_M, LabelledBox, TrackScores, TrackToScore, dynamic_track_scores,
                                  intersection_scores, static_object_scores)
-from slam.metrics import kitti_relative_error, umeyama_rigid
+from slam.metrics import kitti_relative_error
+from urbansg.geometry import inverse, pose_error, umeyama_ground_plane, umeyama_rigid, yaw_from_quaternion
 
 WRONG_LOOP_M, WRONG_LOOP_DEG = 1.0, 3.0  # a loop edge this far from the ground-truth relative pose is wrong
 
@@ -201,8 +202,8 @@ def read_inputs(store) -> ReportInputs:
         canonical = canonical_label(n.label)
         if canonical is None or n.box is None or not n.attributes.get("confirmed", True):
             continue  # unconfirmed candidates (scenegraph.fusion: too little evidence) are not scored
-        static.append(StaticNode(canonical.cls, GroundBox(tuple(n.box.center), tuple(n.box.size), _yaw(n.box.quat_wxyz)),
-                                 frozenset(agents_of.get(n.node_id, ()))))
+        box = GroundBox(tuple(n.box.center), tuple(n.box.size), yaw_from_quaternion(n.box.quat_wxyz))
+        static.append(StaticNode(canonical.cls, box, frozenset(agents_of.get(n.node_id, ()))))
     road = store.nodes_as_of(layer="road")
     crossings = np.array([n.position[:2] for n in road if n.kind == "intersection"], float).reshape(-1, 2)
     crossing_agents = tuple(frozenset(n.attributes.get("agents") or ()) for n in road if n.kind == "intersection")
@@ -247,30 +248,10 @@ def _track_nodes(nodes, members, poses: dict, kf_stamps: dict) -> tuple[TrackNod
     return tuple(out)
 
 
-def _yaw(q) -> float:
-    w, x, y, z = q
-    return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-
-
 # -- scoring -------------------------------------------------------------------------------------
-def umeyama_ground_plane(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
-    """4x4 T (yaw about z, x-y-z translation) minimising sum |dst - T src|^2: Umeyama in the ground plane.
-
-    Both frames are gravity-aligned (a level LiDAR on flat ground; the SLAM world is the first keyframe's),
-    and a full 3-D alignment of a nearly straight drive is ill-posed (any roll about the route fits)."""
-    src, dst = np.asarray(src, float), np.asarray(dst, float)
-    mu_s, mu_d = src.mean(axis=0), dst.mean(axis=0)
-    H = (src[:, :2] - mu_s[:2]).T @ (dst[:, :2] - mu_d[:2])
-    yaw = np.arctan2(H[0, 1] - H[1, 0], H[0, 0] + H[1, 1])
-    T = np.eye(4)
-    T[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
-    T[:3, 3] = mu_d - T[:3, :3] @ mu_s
-    return T
-
-
 def align_per_map(est: dict, gt: dict, map_of: dict, full_3d: bool = False) -> dict:
     """map id -> T_est_gt (4x4) minimising the keyframe position error over that map's keyframes
-    (ground-plane Umeyama by default; ``full_3d``: slam.metrics.umeyama_rigid)."""
+    (``umeyama_ground_plane`` by default; ``full_3d``: ``umeyama_rigid``)."""
     fit = umeyama_rigid if full_3d else umeyama_ground_plane
     out = {}
     for m in sorted(set(map_of.values())):
@@ -282,9 +263,8 @@ def align_per_map(est: dict, gt: dict, map_of: dict, full_3d: bool = False) -> d
 
 def loop_edge_error(edge: LoopEdge, gt: dict) -> tuple[float, float]:
     """(translation m, rotation deg) of an edge against the ground-truth relative pose."""
-    T_true = np.linalg.inv(gt[edge.target]) @ gt[edge.source]
-    E = np.linalg.inv(T_true) @ edge.T_target_source
-    return float(np.linalg.norm(E[:3, 3])), float(np.degrees(np.arccos(np.clip((np.trace(E[:3, :3]) - 1) / 2, -1, 1))))
+    t_err, r_err = pose_error(inverse(gt[edge.target]) @ gt[edge.source], edge.T_target_source)
+    return t_err, float(np.degrees(r_err))
 
 
 def move_box(T: np.ndarray, box: GroundBox) -> GroundBox:

@@ -76,17 +76,6 @@ def dynamic_observations_of(conn: sa.Connection, keys, until_obs_id: int) -> lis
     return [o for o in out if (o.keyframe[0], o.track_instance_id, o.camera_id) in keys]
 
 
-def dynamic_keys_by_keyframe(conn: sa.Connection, until_obs_id: int) -> dict[tuple[str, int], set[tuple]]:
-    """Which track keys have observations in which keyframe (to find the tracks a pose change moves)."""
-    rows = conn.execute(sa.text(
-        "SELECT DISTINCT agent_id, keyframe_seq, track_instance_id, camera_id FROM observations "
-        "WHERE kind = 'dynamic' AND track_instance_id IS NOT NULL AND obs_id <= :until"), {"until": until_obs_id}).all()
-    out: dict[tuple[str, int], set[tuple]] = defaultdict(set)
-    for r in rows:
-        out[(r.agent_id, int(r.keyframe_seq))].add((r.agent_id, int(r.track_instance_id), r.camera_id or ""))
-    return out
-
-
 def pose_revisions_after(conn: sa.Connection, after: int) -> list[int]:
     rows = conn.execute(sa.text("SELECT revision FROM pose_revisions WHERE revision > :a ORDER BY revision"),
                         {"a": after}).all()

@@ -15,6 +15,7 @@ from functools import cached_property
 import numpy as np
 
 from graph_store.records import Box3
+from urbansg.geometry import yaw_quaternion
 
 
 @dataclass(frozen=True)
@@ -52,19 +53,7 @@ class GroundBox:
         return math.hypot(self.size[0], self.size[1]) / 2
 
     def to_box3(self) -> Box3:
-        half = self.yaw / 2
-        return Box3(self.center, self.size, (math.cos(half), 0.0, 0.0, math.sin(half)))
-
-
-def rotation_from_quat(quat_wxyz) -> np.ndarray:
-    w, x, y, z = (float(v) for v in quat_wxyz)
-    n = math.sqrt(w * w + x * x + y * y + z * z)
-    if not n > 0:
-        raise ValueError(f"box quaternion {quat_wxyz!r} has no length")
-    w, x, y, z = w / n, x / n, y / n, z / n
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+        return Box3(self.center, self.size, yaw_quaternion(self.yaw))
 
 
 def box_in_world(box: Box3, T_world_keyframe: np.ndarray, min_extent: float = 0.0) -> GroundBox:
@@ -81,11 +70,6 @@ def box_in_world(box: Box3, T_world_keyframe: np.ndarray, min_extent: float = 0.
     center = (r00 * cx + r01 * cy + r02 * cz + tx, r10 * cx + r11 * cy + r12 * cz + ty, r20 * cx + r21 * cy + r22 * cz + tz)
     size = tuple(max(float(v), min_extent) for v in box.size)
     return GroundBox(center, size, math.atan2(hy, hx))
-
-
-def ground_box(box: Box3, min_extent: float = 0.0) -> GroundBox:
-    """A box already in the world frame."""
-    return box_in_world(box, np.eye(4), min_extent)
 
 
 def polygon_area(poly) -> float:

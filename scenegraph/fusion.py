@@ -347,11 +347,11 @@ def _corners(g: GroundBox) -> np.ndarray:
     return np.array([(x, y, z) for x, y in g.corners for z in (z0, z1)], dtype=np.float64)
 
 
-def filter_object_points(points: np.ndarray, sensor_origin=(0.0, 0.0, 0.0),
-                         tolerance_m: float = FusionParams.point_range_tolerance_m) -> np.ndarray:
+def filter_object_points(points: np.ndarray, sensor_origin=(0.0, 0.0, 0.0), *, tolerance_m: float) -> np.ndarray:
     """Mask of an object's points to keep: drop points whose range from the sensor is more than
-    ``tolerance_m`` in front of or behind the median range (background and occluders leaking into a
-    2-D mask). ``points`` (N, >=3) in the sensor's frame or any frame with ``sensor_origin`` given."""
+    ``tolerance_m`` (the caller's ``FusionParams.point_range_tolerance_m``) in front of or behind the median
+    range (background and occluders leaking into a 2-D mask). ``points`` (N, >=3) in the sensor's frame or any
+    frame with ``sensor_origin`` given."""
     xyz = np.asarray(points, dtype=float)[:, :3]
     if len(xyz) == 0:
         return np.zeros(0, dtype=bool)

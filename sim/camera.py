@@ -18,6 +18,7 @@ import numpy as np
 
 from datasets.base import CameraIntrinsics
 from sim.raycast import WorldCaster, rotate
+from urbansg.geometry import pose_from_xy_yaw
 
 # camera axes (x right, y down, z forward) expressed in the vehicle frame (x forward, y left, z up)
 R_VEHICLE_CAMERA_FORWARD = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
@@ -51,7 +52,7 @@ def surround_rig(width: int = 640, height: int = 360, hfov_deg: float = 90.0, mo
     for i in range(n_cameras):
         yaw_deg = round(i * 360 / n_cameras)
         yaw = np.radians(yaw_deg)
-        Rz = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
+        Rz = pose_from_xy_yaw(0.0, 0.0, yaw)[:3, :3]
         T = np.eye(4)
         T[:3, :3] = Rz @ R_VEHICLE_CAMERA_FORWARD
         T[:3, 3] = Rz @ np.array([1.0, 0.0, 0.0]) + [0.0, 0.0, mount_height]

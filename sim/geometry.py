@@ -1,4 +1,4 @@
-"""Small geometry helpers: a labelled triangle-mesh builder, polylines, planar poses."""
+"""Small geometry helpers: a labelled triangle-mesh builder, polylines (poses: urbansg.geometry)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -184,11 +184,3 @@ def offset_polyline(xy: np.ndarray, d: float) -> np.ndarray:
     normals = np.vstack([seg_normals[:1], seg_normals[:-1] + seg_normals[1:], seg_normals[-1:]])
     normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-9)
     return xy + d * normals
-
-
-def pose_2d(x: float, y: float, z: float, yaw: float) -> np.ndarray:
-    T = np.eye(4)
-    c, s = np.cos(yaw), np.sin(yaw)
-    T[:2, :2] = [[c, -s], [s, c]]
-    T[:3, 3] = [x, y, z]
-    return T

@@ -12,9 +12,10 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from datasets.tum import Trajectory
-from sim.geometry import Polyline, pose_2d
+from sim.geometry import Polyline
 from sim.traffic import lane_offset
 from urbansg.errors import ValidationError
+from urbansg.geometry import pose_from_xy_yaw
 
 
 def _cost(a, b, d) -> float:
@@ -80,7 +81,7 @@ class GraphRoute:
         arc, times = self._timing
         s = float(np.interp(t - self.t_start, times, arc))  # waits at the start before t_start, stops at the end
         x, y = self.lane.at(s)
-        return pose_2d(x, y, 0.0, float(self.lane.heading(s)))
+        return pose_from_xy_yaw(x, y, float(self.lane.heading(s)))
 
 
 @dataclass(frozen=True)

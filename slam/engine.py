@@ -18,8 +18,8 @@ from slam.candidates import ScanContextIndex, proximity_candidates
 from slam.config import SlamConfig
 from slam.maps import MapRegistry
 from slam.posegraph import PoseGraph
-from slam.verification import prepare_for_matching, verify_loop, yaw_matrix
-from urbansg.geometry import matrix_from_tq
+from slam.verification import prepare_for_matching, verify_loop
+from urbansg.geometry import matrix_from_tq, pose_error, pose_from_xy_yaw
 
 
 @dataclass(frozen=True)
@@ -235,8 +235,8 @@ class SlamEngine:
                 # A street looks alike from both ends: a view driven the other way often has its best
                 # column shift half a turn off, so the half turn is the second hypothesis.
                 for turn in (0.0, np.pi) if cfg.verify_half_turn else (0.0,):
-                    edge = self._verify(arrival, cand.key, key, yaw_matrix(yaw + turn), "scancontext", cand.distance,
-                                        scan, self._join_config if joining else cfg)
+                    edge = self._verify(arrival, cand.key, key, pose_from_xy_yaw(0.0, 0.0, yaw + turn), "scancontext",
+                                        cand.distance, scan, self._join_config if joining else cfg)
                     if edge is None:
                         continue
                     if not joining:
@@ -406,9 +406,8 @@ class SlamEngine:
             verdict = verify_loop(self._scan(t), self._scan(s), T_init, cfg)
             if not verdict.accepted:
                 continue
-            E = np.linalg.inv(T_init) @ verdict.T_target_source
-            angle = np.degrees(np.arccos(np.clip((np.trace(E[:3, :3]) - 1) / 2, -1, 1)))
-            if np.linalg.norm(E[:3, 3]) > cfg.join_confirm_t or angle > cfg.join_confirm_r:
+            t_err, r_err = pose_error(T_init, verdict.T_target_source)
+            if t_err > cfg.join_confirm_t or np.degrees(r_err) > cfg.join_confirm_r:
                 return [], True
             (ta, ts), (sa, ss) = self.nodes[t], self.nodes[s]
             edges.append(LoopEdge(arrival, ta, ts, sa, ss, verdict.T_target_source, "proximity", float("nan"),

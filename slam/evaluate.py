@@ -19,6 +19,7 @@ from slam.config import SlamConfig
 from slam.engine import SlamEngine
 from slam.metrics import ate_rmse, kitti_relative_error
 from slam.simdata import SimKeyframes, simulate_keyframes
+from urbansg.geometry import inverse, pose_error
 
 
 def _labels(r):
@@ -27,8 +28,9 @@ def _labels(r):
 
 def _edge_error(sim: SimKeyframes, e) -> tuple[float, float]:
     gt = sim.gt_T_world_keyframe
-    E = np.linalg.inv(np.linalg.inv(gt[(e.target_agent, e.target_seq)]) @ gt[(e.source_agent, e.source_seq)]) @ e.T_target_source
-    return float(np.linalg.norm(E[:3, 3])), float(np.degrees(np.arccos(np.clip((np.trace(E[:3, :3]) - 1) / 2, -1, 1))))
+    T_true = inverse(gt[(e.target_agent, e.target_seq)]) @ gt[(e.source_agent, e.source_seq)]
+    t_err, r_err = pose_error(T_true, e.T_target_source)
+    return t_err, float(np.degrees(r_err))
 
 
 def _first_overlap(sim: SimKeyframes, records) -> float | None:

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import sqlalchemy as sa
 
+from datasets.tum import write_tum
 from graph_store import slam_tables
 from slam.config import SlamConfig
 from urbansg.geometry import tq_from_matrix
@@ -43,11 +44,9 @@ def export_trajectories(store, out_dir: str | Path, config: SlamConfig = SlamCon
         if (n.agent_id, n.seq) in poses:
             per_agent[n.agent_id].append(n)
     for agent, agent_nodes in sorted(per_agent.items()):
-        path = out / f"{agent}.tum"
-        lines = [f"{stamps[(n.agent_id, n.seq)]:.6f} {_tq_text(poses[(n.agent_id, n.seq)])}"
-                 for n in sorted(agent_nodes, key=lambda n: n.seq)]
-        path.write_text("\n".join(lines) + "\n")
-        written[agent] = path
+        keys = [(n.agent_id, n.seq) for n in sorted(agent_nodes, key=lambda n: n.seq)]
+        written[agent] = out / f"{agent}.tum"
+        write_tum(written[agent], np.array([stamps[k] for k in keys]), np.array([poses[k] for k in keys]))
     written["g2o"] = _write_g2o(out / "pose_graph.g2o", nodes, poses, odom, slam_tables.loop_edges(store), config)
     return written
 

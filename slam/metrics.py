@@ -5,19 +5,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-
-def umeyama_rigid(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
-    """4x4 T minimising sum |dst - T src|^2 over rotations and translations (no scale)."""
-    mu_s, mu_d = src.mean(axis=0), dst.mean(axis=0)
-    cov = (dst - mu_d).T @ (src - mu_s) / len(src)
-    U, _, Vt = np.linalg.svd(cov)
-    S = np.eye(3)
-    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
-        S[2, 2] = -1
-    T = np.eye(4)
-    T[:3, :3] = U @ S @ Vt
-    T[:3, 3] = mu_d - T[:3, :3] @ mu_s
-    return T
+from urbansg.geometry import inverse, pose_error, transform_points, umeyama_rigid
 
 
 def ate_rmse(est_xyz: np.ndarray, gt_xyz: np.ndarray, align: bool = True) -> float:
@@ -25,8 +13,7 @@ def ate_rmse(est_xyz: np.ndarray, gt_xyz: np.ndarray, align: bool = True) -> flo
     est = np.asarray(est_xyz, dtype=np.float64)
     gt = np.asarray(gt_xyz, dtype=np.float64)
     if align:
-        T = umeyama_rigid(est, gt)
-        est = est @ T[:3, :3].T + T[:3, 3]
+        est = transform_points(umeyama_rigid(est, gt), est)
     return float(np.sqrt(np.mean(np.sum((est - gt) ** 2, axis=1))))
 
 
@@ -49,9 +36,8 @@ def kitti_relative_error(est: list[np.ndarray], gt: list[np.ndarray],
             j = int(np.searchsorted(dist, dist[i] + L))
             if j >= len(gt):
                 continue
-            E = np.linalg.inv(np.linalg.inv(gt[i]) @ gt[j]) @ (np.linalg.inv(est[i]) @ est[j])
-            t_err.append(np.linalg.norm(E[:3, 3]) / L)
-            angle = np.arccos(np.clip((np.trace(E[:3, :3]) - 1) / 2, -1.0, 1.0))
+            t, angle = pose_error(inverse(gt[i]) @ gt[j], inverse(est[i]) @ est[j])
+            t_err.append(t / L)
             r_err.append(np.degrees(angle) / L)
     if not t_err:
         return RelativeError(float("nan"), float("nan"), 0)

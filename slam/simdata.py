@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from graph_store.records import KeyframeRecord
+from urbansg.geometry import pose_from_xy_yaw
 
 # The REFERENCE shifts of agents 2 and 3, plus a yaw each; agent 0 is rotated too.
 DEFAULT_OFFSETS = ((0.0, 0.0, 0.7), (500.0, 200.0, -2.1), (1000.0, 400.0, 2.8))
@@ -32,13 +33,6 @@ class DriftModel:
     sigma_yaw: float = 0.002  # rad per step
     sigma_tilt: float = 0.0005  # roll/pitch noise per step (rad)
     scale_bias: float = 0.005  # odometry over-estimates distance by this fraction
-
-
-def yaw_pose(x: float, y: float, yaw: float) -> np.ndarray:
-    T = np.eye(4)
-    T[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
-    T[:2, 3] = x, y
-    return T
 
 
 def _small_rotation(rng: np.random.Generator, drift: DriftModel) -> np.ndarray:
@@ -114,7 +108,7 @@ def simulate_keyframes(spec: str = "sim:procedural?seed=3", agents: int = 3, spa
         gt = [sim.gt_T_world_lidar(i, float(t)) for t in stamps]
         rng = np.random.default_rng([seed, i, 99])
         ox, oy, oyaw = offsets[i % len(offsets)]
-        T_odom_world = yaw_pose(ox, oy, oyaw)
+        T_odom_world = pose_from_xy_yaw(ox, oy, oyaw)
         offsets_out[agent_id] = T_odom_world
         odom = drifted_odometry(gt, rng, drift)
         for k, (t, T_gt, T_o) in enumerate(zip(stamps, gt, odom)):

@@ -46,13 +46,6 @@ def prepare_for_matching(points: np.ndarray, labels: np.ndarray | None, config: 
     return prepare_scan(kept, RegistrationConfig(voxel_size=config.scan_voxel, num_threads=config.prepare_threads))
 
 
-def yaw_matrix(yaw: float) -> np.ndarray:
-    T = np.eye(4)
-    c, s = np.cos(yaw), np.sin(yaw)
-    T[:2, :2] = [[c, -s], [s, c]]
-    return T
-
-
 def verify_loop(target: PreparedScan, source: PreparedScan, T_target_source_init: np.ndarray,
                 config: SlamConfig = SlamConfig()) -> LoopVerdict:
     base = RegistrationConfig(voxel_size=config.scan_voxel, num_threads=config.verify_threads,

@@ -33,7 +33,6 @@ def test_every_error_names_a_real_status_code():
     (errors.QueryTimeoutError("ran 5 s"), grpc.StatusCode.DEADLINE_EXCEEDED, "timeout_s"),
     (errors.SqlRefusedError("not one query"), grpc.StatusCode.INVALID_ARGUMENT, "sql"),
     (errors.OverloadedError("queue full"), grpc.StatusCode.RESOURCE_EXHAUSTED, ""),
-    (errors.ConflictError("other payload"), grpc.StatusCode.ALREADY_EXISTS, ""),
     (errors.StoreLockedError("held"), grpc.StatusCode.UNAVAILABLE, ""),
     (errors.ModelUnavailableError("pip install it"), grpc.StatusCode.FAILED_PRECONDITION, "text"),
 ])

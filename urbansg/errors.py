@@ -70,12 +70,6 @@ class SchemaVersionError(StoreError):
     """The database is not at the migration head this code expects."""
 
 
-class ConflictError(StoreError):
-    """A different payload already exists under the same idempotency key."""
-
-    grpc_code = "ALREADY_EXISTS"
-
-
 class NotFoundError(StoreError):
     """A referenced entity (agent, keyframe, node) does not exist; ``field``: the request field that named it."""
 

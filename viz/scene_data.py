@@ -12,7 +12,6 @@ builder writes it, ``map`` (kind ``keyframe``); nodes of any other layer are kep
 from __future__ import annotations
 
 import bisect
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -22,6 +21,7 @@ from graph_store.records import GraphRevisionInfo, NodeVersion
 from graph_store.scene_inputs import keyframe_pose_history
 from graph_store.scene_reads import row_to_version
 from urbansg.errors import ValidationError
+from urbansg.geometry import yaw_from_quaternion
 
 KNOWN_LAYERS = ("road", "static", "dynamic", "map")
 
@@ -128,11 +128,6 @@ class SceneData:
 
 
 # -- helpers ----------------------------------------------------------------------------------------
-def yaw_of(quat_wxyz) -> float:
-    w, x, y, z = quat_wxyz
-    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-
-
 def check_revision(store, as_of: int | None) -> tuple[int, int]:
     """(revision to draw, current revision); a revision outside [1, current] is a ValidationError."""
     current = store.current_graph_revision()
@@ -217,7 +212,7 @@ def _points(nodes: list[NodeVersion], kind_of=lambda n: n.kind) -> PointLayer:
 
 def _statics(nodes: list[NodeVersion]) -> StaticObjects:
     size = [n.box.size if n.box is not None else (0.0, 0.0, 0.0) for n in nodes]
-    yaw = [yaw_of(n.box.quat_wxyz) if n.box is not None else 0.0 for n in nodes]
+    yaw = [yaw_from_quaternion(n.box.quat_wxyz) if n.box is not None else 0.0 for n in nodes]
     return StaticObjects(np.array([n.node_id for n in nodes], dtype=np.int64),
                          np.array([n.position[:2] for n in nodes], dtype=np.float64).reshape(-1, 2),
                          tuple(n.kind for n in nodes), np.array(size, dtype=np.float64).reshape(-1, 3),

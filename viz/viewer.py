@@ -11,8 +11,9 @@ import pathlib
 import time
 from importlib import resources
 
+from urbansg.geometry import yaw_from_quaternion
 from viz import render
-from viz.scene_data import SceneHistory, effective_pose_revisions, scene_history, yaw_of
+from viz.scene_data import SceneHistory, effective_pose_revisions, scene_history
 
 
 def _r(v: float, digits: int = 3) -> float:
@@ -46,7 +47,7 @@ def payload(history: SceneHistory, title: str, source: str) -> dict:
     nodes = []
     for v in history.versions:
         box = None if v.box is None else [_r(v.box.size[0]), _r(v.box.size[1]), _r(v.box.size[2]),
-                                          _r(yaw_of(v.box.quat_wxyz), 4)]
+                                          _r(yaw_from_quaternion(v.box.quat_wxyz), 4)]
         nodes.append([v.node_id, v.version, v.layer, v.kind, v.label, v.valid_from, v.valid_to,
                       _r(v.position[0]), _r(v.position[1]), _r(v.position[2]), box, _clean(v.attributes)])
     agents = list(history.agents)

@@ -10,8 +10,7 @@ from scipy.optimize import minimize
 
 from evaluation.groundtruth import GroundTruth, GtActor, GtObject, turned_junctions
 from evaluation.report import (LoopEdge, ReportInputs, StaticNode, TrackNode, compute_report, judge_events,
-                               majority_instance, move_box, merge_is_right, read_inputs, split_is_right,
-                               umeyama_ground_plane)
+                               majority_instance, move_box, merge_is_right, read_inputs, split_is_right)
 from graph_store.records import Box3
 from scenegraph.boxes import GroundBox
 
@@ -83,16 +82,6 @@ def test_ate_equals_the_best_rigid_fit_found_by_brute_force(run):
     assert report.ate_m == pytest.approx(best.fun, rel=1e-4)
     assert report.agents["a0"].ate_m < report.agents["a1"].ate_m  # the noise is on a1 only
     assert report.agents["a1"].keyframes == 60 and report.maps_joined
-
-
-def test_ground_plane_umeyama_recovers_a_known_transform():
-    rng = np.random.default_rng(1)
-    src = np.column_stack([rng.uniform(-50, 50, 40), rng.uniform(-50, 50, 40), rng.normal(0, 0.1, 40)])
-    T = pose(12.0, -7.0, 2.5, z=0.4)
-    got = umeyama_ground_plane(src, src @ T[:3, :3].T + T[:3, 3])
-    np.testing.assert_allclose(got, T, atol=1e-9)
-    line = np.column_stack([np.arange(20.0), np.zeros(20), np.zeros(20)])  # a straight drive: still well posed
-    np.testing.assert_allclose(umeyama_ground_plane(line, line @ T[:3, :3].T + T[:3, 3]), T, atol=1e-9)
 
 
 def test_loop_edges_are_counted_and_judged_against_ground_truth(run):

@@ -260,7 +260,8 @@ def test_static_point_outliers_in_front_and_behind_are_dropped():
     tree = rng.normal([20.0, 3.0, 2.0], 0.8, (200, 3))
     background = rng.normal([35.0, 5.0, 2.0], 0.5, (15, 3))
     occluder = rng.normal([6.0, 1.0, 1.0], 0.3, (10, 3))
-    keep = filter_object_points(np.vstack([tree, background, occluder]))
+    keep = filter_object_points(np.vstack([tree, background, occluder]),
+                                tolerance_m=FusionParams().point_range_tolerance_m)
     assert keep[:200].mean() > 0.97 and not keep[200:].any()
     b = box_from_points(np.vstack([tree, background, occluder])[keep])
     assert 18 < b.center[0] < 22 and b.size[0] < 6

@@ -6,6 +6,7 @@ import numpy as np
 from slam.config import SlamConfig
 from slam.engine import SlamEngine
 from slam.metrics import ate_rmse
+from urbansg.geometry import inverse, pose_error
 
 
 SUBSET = 120  # keyframes of the store and restart tests (the first map join happens within them)
@@ -26,11 +27,10 @@ def run_engine(sim, config: SlamConfig = SlamConfig(), engine_cls=SlamEngine, re
 
 def edge_error(sim, edge) -> tuple[float, float]:
     """(translation m, rotation deg) error of a loop edge against ground truth."""
-    T_gt = np.linalg.inv(sim.gt_T_world_keyframe[(edge.target_agent, edge.target_seq)]) @ \
+    T_gt = inverse(sim.gt_T_world_keyframe[(edge.target_agent, edge.target_seq)]) @ \
         sim.gt_T_world_keyframe[(edge.source_agent, edge.source_seq)]
-    E = np.linalg.inv(T_gt) @ edge.T_target_source
-    angle = np.degrees(np.arccos(np.clip((np.trace(E[:3, :3]) - 1) / 2, -1, 1)))
-    return float(np.linalg.norm(E[:3, 3])), float(angle)
+    t_err, r_err = pose_error(T_gt, edge.T_target_source)
+    return t_err, float(np.degrees(r_err))
 
 
 def engine_ate(sim, engine, agents=None) -> float:

@@ -6,8 +6,9 @@ import pytest
 
 from slam import scancontext as sc
 from slam.config import SlamConfig
-from slam.verification import prepare_for_matching, static_points, verify_loop, yaw_matrix
+from slam.verification import prepare_for_matching, static_points, verify_loop
 from slam_testkit import labels_of
+from urbansg.geometry import pose_error, pose_from_xy_yaw
 
 
 def _by_key(sim):
@@ -20,7 +21,7 @@ def _verify(sim, a, b, config=SlamConfig()):
     pa, pb = ra.points(), rb.points()
     _, shift = sc.best_shift(sc.spectral(sc.descriptor(static_points(pb, labels_of(rb)))),
                              [sc.spectral(sc.descriptor(static_points(pa, labels_of(ra))))])
-    T_init = yaw_matrix(sc.yaw_of_shift(int(shift[0])))
+    T_init = pose_from_xy_yaw(0.0, 0.0, sc.yaw_of_shift(int(shift[0])))
     return verify_loop(prepare_for_matching(pa, labels_of(ra), config),
                        prepare_for_matching(pb, labels_of(rb), config), T_init, config)
 
@@ -41,9 +42,9 @@ def test_the_same_place_seen_by_two_agents_is_accepted_with_the_true_transform(s
     verdict = _verify(sim_keyframes, a, b)
     assert verdict.accepted, verdict.reason
     T_true = np.linalg.inv(sim_keyframes.gt_T_world_keyframe[a]) @ sim_keyframes.gt_T_world_keyframe[b]
-    E = np.linalg.inv(T_true) @ verdict.T_target_source
-    assert np.linalg.norm(E[:3, 3]) < 0.2
-    assert np.degrees(np.arccos(np.clip((np.trace(E[:3, :3]) - 1) / 2, -1, 1))) < 1.0
+    t_err, r_err = pose_error(T_true, verdict.T_target_source)
+    assert t_err < 0.2
+    assert np.degrees(r_err) < 1.0
 
 
 def test_wrong_places_are_rejected(sim_keyframes):

@@ -8,6 +8,7 @@ import numpy as np
 
 from slam.config import SlamConfig
 from slam_testkit import edge_error, run_engine
+from urbansg.geometry import pose_error
 
 
 def _perfect_odometry(sim):
@@ -18,8 +19,8 @@ def _perfect_odometry(sim):
 
 
 def _se3_error(T_ref: np.ndarray, T: np.ndarray) -> tuple[float, float]:
-    E = np.linalg.inv(T_ref) @ T
-    return float(np.linalg.norm(E[:3, 3])), float(np.degrees(np.arccos(np.clip((np.trace(E[:3, :3]) - 1) / 2, -1, 1))))
+    t_err, r_err = pose_error(T_ref, T)
+    return t_err, float(np.degrees(r_err))
 
 
 def test_the_route_overlaps_only_in_opposite_directions(opposite_keyframes):

@@ -5,7 +5,7 @@ import numpy as np
 
 from slam.config import SlamConfig
 from slam.posegraph import PoseGraph
-from slam.simdata import yaw_pose
+from urbansg.geometry import pose_from_xy_yaw
 
 
 class _FailingOnce:
@@ -30,15 +30,15 @@ def test_failed_isam2_update_falls_back_to_batch_and_qr():
     graph.add_pose(0, truth[0])
     graph.add_prior(0, truth[0])
     for key in range(1, 4):
-        step = yaw_pose(2.0, 0.0, 0.1)
+        step = pose_from_xy_yaw(2.0, 0.0, 0.1)
         truth.append(truth[-1] @ step)
         graph.add_pose(key, truth[-1])
         graph.add_between("odometry", key - 1, key, step)
     graph.update()
     graph._isam = _FailingOnce(graph._isam)
-    step = yaw_pose(2.0, 0.0, 0.1)
+    step = pose_from_xy_yaw(2.0, 0.0, 0.1)
     truth.append(truth[-1] @ step)
-    graph.add_pose(4, truth[-1] @ yaw_pose(0.5, 0.2, 0.0))  # a poor initial guess the solver must correct
+    graph.add_pose(4, truth[-1] @ pose_from_xy_yaw(0.5, 0.2, 0.0))  # a poor initial guess the solver must correct
     graph.add_between("odometry", 3, 4, step)
     graph.update()
     assert graph.factorization == "QR"

@@ -4,15 +4,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from slam.metrics import ate_rmse, kitti_relative_error, umeyama_rigid
-from slam.simdata import yaw_pose
+from slam.metrics import ate_rmse, kitti_relative_error
+from urbansg.geometry import pose_from_xy_yaw
 
 
 def _trajectory(n=200, seed=0, turn=0.05):
     rng = np.random.default_rng(seed)
     poses, T = [], np.eye(4)
     for _ in range(n):
-        T = T @ yaw_pose(2.0, 0.0, rng.normal(0, turn))
+        T = T @ pose_from_xy_yaw(2.0, 0.0, rng.normal(0, turn))
         poses.append(T.copy())
     return poses
 
@@ -23,8 +23,8 @@ def test_ate_matches_evo():
 
     gt = _trajectory()
     rng = np.random.default_rng(1)
-    offset = yaw_pose(300.0, -40.0, 1.1)
-    est = [offset @ T @ yaw_pose(*rng.normal(0, 0.5, 2), 0.0) for T in gt]
+    offset = pose_from_xy_yaw(300.0, -40.0, 1.1)
+    est = [offset @ T @ pose_from_xy_yaw(*rng.normal(0, 0.5, 2), 0.0) for T in gt]
     stamps = np.arange(len(gt), dtype=float)
     traj_ref, traj_est = PoseTrajectory3D(poses_se3=gt, timestamps=stamps), PoseTrajectory3D(poses_se3=est, timestamps=stamps)
     traj_ref, traj_est = sync.associate_trajectories(traj_ref, traj_est)
@@ -35,14 +35,6 @@ def test_ate_matches_evo():
     ours = ate_rmse(np.array([T[:3, 3] for T in est]), np.array([T[:3, 3] for T in gt]))
     assert ours == pytest.approx(expected, rel=1e-6)
     assert ours > 0.3  # not trivially zero
-
-
-def test_umeyama_recovers_a_known_rigid_transform():
-    rng = np.random.default_rng(2)
-    src = rng.normal(0, 10, (50, 3))
-    T = yaw_pose(5.0, -3.0, 0.7)
-    T[2, 3] = 1.5
-    np.testing.assert_allclose(umeyama_rigid(src, src @ T[:3, :3].T + T[:3, 3]), T, atol=1e-9)
 
 
 def test_kitti_relative_error_of_a_scaled_trajectory_is_the_scale_error():
