@@ -33,7 +33,6 @@ class FusionParams:
     grid_cell_m: float = 8.0  # spatial hash cell for overlap candidates (about a large tree crown)
     min_extent_m: float = 0.05  # box sides are at least this (no zero volumes)
     geometry_tolerance_m: float = 1e-4  # smaller geometry changes are not reported as retransforms
-    point_range_tolerance_m: float = 2.5  # static point outliers: |range - median range| above this is dropped
     # -- association across partial views and confusable labels (issue 14) --
     vote_only_classes: tuple[str, ...] = ("pole",)  # fused and voted, never a confirmed object (not a paper class)
     confusable: tuple[tuple[str, ...], ...] = (("tree", "traffic sign", "traffic light", "pole"),)  # may associate

@@ -345,24 +345,3 @@ def _thinned(points, limit: int) -> np.ndarray:
 def _corners(g: GroundBox) -> np.ndarray:
     z0, z1 = g.z_range()
     return np.array([(x, y, z) for x, y in g.corners for z in (z0, z1)], dtype=np.float64)
-
-
-def filter_object_points(points: np.ndarray, sensor_origin=(0.0, 0.0, 0.0), *, tolerance_m: float) -> np.ndarray:
-    """Mask of an object's points to keep: drop points whose range from the sensor is more than
-    ``tolerance_m`` (the caller's ``FusionParams.point_range_tolerance_m``) in front of or behind the median
-    range (background and occluders leaking into a 2-D mask). ``points`` (N, >=3) in the sensor's frame or any
-    frame with ``sensor_origin`` given."""
-    xyz = np.asarray(points, dtype=float)[:, :3]
-    if len(xyz) == 0:
-        return np.zeros(0, dtype=bool)
-    ranges = np.linalg.norm(xyz - np.asarray(sensor_origin, dtype=float), axis=1)
-    return np.abs(ranges - np.median(ranges)) <= tolerance_m
-
-
-def box_from_points(points: np.ndarray, min_extent: float = FusionParams.min_extent_m) -> Box3:
-    """Axis-aligned box (in the points' frame) around points, for observations that carry no box."""
-    xyz = np.asarray(points, dtype=float)[:, :3]
-    if len(xyz) == 0:
-        raise ValidationError("points", "no points to bound")
-    lo, hi = xyz.min(axis=0), xyz.max(axis=0)
-    return Box3(tuple(float(v) for v in (lo + hi) / 2), tuple(float(max(v, min_extent)) for v in hi - lo))

@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 from graph_store.records import Box3
 from scenegraph.boxes import GroundBox, overlap_ratio
 from scenegraph.config import FusionParams
-from scenegraph.fusion import FusionState, StaticObservation, box_from_points, filter_object_points
+from scenegraph.fusion import FusionState, StaticObservation
 from urbansg.errors import ValidationError
 
 
@@ -253,18 +253,6 @@ def test_bad_input_is_refused_naming_the_field():
     assert err.value.field == "observations[0].obs_id"
     with pytest.raises(ValidationError):
         state.add_observations([], {"k": pose(1.0)})  # a placed keyframe moves only through apply_poses
-
-
-def test_static_point_outliers_in_front_and_behind_are_dropped():
-    rng = np.random.default_rng(0)
-    tree = rng.normal([20.0, 3.0, 2.0], 0.8, (200, 3))
-    background = rng.normal([35.0, 5.0, 2.0], 0.5, (15, 3))
-    occluder = rng.normal([6.0, 1.0, 1.0], 0.3, (10, 3))
-    keep = filter_object_points(np.vstack([tree, background, occluder]),
-                                tolerance_m=FusionParams().point_range_tolerance_m)
-    assert keep[:200].mean() > 0.97 and not keep[200:].any()
-    b = box_from_points(np.vstack([tree, background, occluder])[keep])
-    assert 18 < b.center[0] < 22 and b.size[0] < 6
 
 
 def test_observations_of_maps_not_yet_joined_never_associate_and_merge_when_the_maps_join():
