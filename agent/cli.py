@@ -27,35 +27,26 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Odometry, keyframes and open-vocabulary perception on each frame, streamed to --server."""
         from agent.config import AgentConfig, dump_config as dump
-        from urbansg.errors import UrbansgError
 
         config = AgentConfig()
         if dump_config:
             typer.echo(dump(config))
             return
-        try:
-            if dry_run:
-                from agent.runner import default_detector_kind, make_detector, run
-                from datasets.spec import open_dataset
+        if dry_run:
+            from agent.runner import default_detector_kind, make_detector, run
+            from datasets.spec import open_dataset
 
-                det = make_detector(detector or default_detector_kind(dataset), onnx_model, onnx_prompts)
-                summary = run(open_dataset(dataset, agent=agent_index), config, det, None, start_at, max_frames, progress)
-                typer.echo(_summary_line(agent_id, summary))
-                return
-            if not server:
-                raise UrbansgError("--server HOST:PORT is required (or --dry-run)")
-            from agent.service import stream_agent
-            from ingest.client import RpcError
+            det = make_detector(detector or default_detector_kind(dataset), onnx_model, onnx_prompts)
+            summary = run(open_dataset(dataset, agent=agent_index), config, det, None, start_at, max_frames, progress)
+            typer.echo(_summary_line(agent_id, summary))
+            return
+        if not server:
+            raise typer.BadParameter("--server HOST:PORT is required (or --dry-run)", param_hint="--server")
+        from agent.service import stream_agent
 
-            try:
-                report = stream_agent(server, agent_id, token or os.environ.get("URBANSG_AGENT_TOKEN"), dataset,
-                                      agent_index, config, detector, start_at, max_frames, time_offset, progress,
-                                      onnx_model, onnx_prompts)
-            except RpcError as exc:
-                raise UrbansgError(f"server {server} refused: {exc.code().name}: {exc.details()}") from None
-        except UrbansgError as exc:
-            typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
-            raise typer.Exit(2)
+        report = stream_agent(server, agent_id, token or os.environ.get("URBANSG_AGENT_TOKEN"), dataset,
+                              agent_index, config, detector, start_at, max_frames, time_offset, progress,
+                              onnx_model, onnx_prompts)
         stats = report.client
         typer.echo(_summary_line(agent_id, report.summary) + f"; acked {stats.acked}, rejected {len(stats.rejected)}, "
                    f"reconnects {stats.reconnects}; time offset {report.time_offset_s:.1f} s; T_world_odom "

@@ -1,7 +1,6 @@
 """`urbansg find`, `urbansg history`, `urbansg events`: against a server (--server) or a database (--db)."""
 from __future__ import annotations
 
-import json
 import os
 import sys
 import time
@@ -9,8 +8,7 @@ from typing import Optional
 
 import typer
 
-from api.queries import FindResult, NodeQuery
-from graph_store.readonly import QueryResult, format_result
+from urbansg.cli_support import ResultFormat, output_checked
 
 NODE_COLUMNS = ("node_id", "version", "layer", "kind", "label", "x", "y", "z", "distance", "text_score",
                 "valid_from", "valid_to", "attributes")
@@ -50,7 +48,7 @@ class _Backend:
     def __exit__(self, *exc):
         (self.client or self.store).close()
 
-    def find(self, query: NodeQuery) -> FindResult:
+    def find(self, query):
         if self.client:
             return self.client.find_nodes(query)
         from api.queries import find_nodes
@@ -74,38 +72,37 @@ class _Backend:
 
 def _version_row(v, distance=None, score=None) -> tuple:
     return (v.node_id, v.version, v.layer, v.kind, v.label, *v.position, distance, score, v.valid_from, v.valid_to,
-            json.dumps(v.attributes, sort_keys=True))
+            v.attributes)
 
 
 def _event_row(e) -> tuple:
     return (e.event_id, e.revision, e.kind, e.cause_kind, e.cause_ref, e.created_at,
-            " ".join(f"{n}:{r}" for n, r in e.nodes), json.dumps(e.details, sort_keys=True))
+            " ".join(f"{n}:{r}" for n, r in e.nodes), e.details)
 
 
-def _emit(columns, rows, fmt: str) -> None:
-    sys.stdout.write(format_result(QueryResult(columns, tuple(rows), False), fmt))
+def _table(columns, rows):
+    from urbansg.results import QueryResult
+
+    return QueryResult(tuple(columns), tuple(rows), False)
 
 
-def _run(fn):
-    """Library and RPC errors become one clear line and exit code 2 (not a traceback)."""
-    import grpc
+def _emit(result, fmt: ResultFormat, out: str | None, **extra) -> None:
+    """One result in one format; JSON carries ``extra`` (e.g. the graph revision) in the same document."""
+    from urbansg.results import json_text, result_document, write_result, write_text
 
-    from urbansg.errors import UrbansgError
-
-    try:
-        fn()
-    except grpc.RpcError as exc:
-        typer.echo(f"error: {exc.code().name}: {exc.details()}", err=True)
-        raise typer.Exit(2)
-    except UrbansgError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2)
+    if fmt is ResultFormat.json:
+        write_text(json_text(result_document(result, **extra)), out, sys.stdout)
+        return
+    write_result(result, fmt.value, out, sys.stdout)
+    if fmt is ResultFormat.table and extra:
+        typer.echo("(" + ", ".join(f"{k.replace('_', ' ')} {v}" for k, v in extra.items()) + ")")
 
 
 SERVER = typer.Option(None, "--server", help="query a server at HOST:PORT (else the database --db)")
 TOKEN = typer.Option(None, "--token", help="READ bearer token for --server (default: URBANSG_TOKEN)")
 DB = typer.Option(None, "--db", help="store URL (default: URBANSG_DB)")
-FORMAT = typer.Option("table", "--format", help="table | csv | json")
+FORMAT = typer.Option(ResultFormat.table, "--format", help="table | csv | json | parquet (csv, json: exact)")
+OUT = typer.Option(None, "--out", help="write to this file instead of standard output")
 
 
 def register(app: typer.Typer) -> None:
@@ -124,56 +121,72 @@ def register(app: typer.Typer) -> None:
         as_of: Optional[int] = typer.Option(None, "--as-of", help="as of this graph revision"),
         at_time: Optional[float] = typer.Option(None, "--at-time", help="as of this time (Unix seconds)"),
         limit: int = typer.Option(1000, help="most results"),
-        server: Optional[str] = SERVER, token: Optional[str] = TOKEN, db: Optional[str] = DB, fmt: str = FORMAT,
+        server: Optional[str] = SERVER, token: Optional[str] = TOKEN, db: Optional[str] = DB,
+        fmt: ResultFormat = FORMAT, out: Optional[str] = OUT,
     ) -> None:
         """Find scene-graph nodes; all given filters combine (AND)."""
+        from api.queries import NodeQuery
+
+        output_checked(fmt, out)
         query = NodeQuery(box=_pair(box, "--box", 4), near=_pair(near, "--near"), radius=radius, k=knn,
                           near_node=near_node, node_distance=node_distance if near_node else 0.0, layer=layer,
                           label=label, text=text, min_score=min_score, revision=as_of, at_time=at_time, limit=limit)
 
-        def go():
-            with _Backend(server, token, db) as backend:
-                result = backend.find(query)
-            _emit(NODE_COLUMNS, [_version_row(m.node, m.distance, m.text_score) for m in result.matches], fmt)
-            if fmt == "table":
-                typer.echo(f"(as of graph revision {result.revision})")
-
-        _run(go)
+        with _Backend(server, token, db) as backend:
+            result = backend.find(query)
+        rows = [_version_row(m.node, m.distance, m.text_score) for m in result.matches]
+        _emit(_table(NODE_COLUMNS, rows), fmt, out, graph_revision=result.revision)
 
     @app.command("history")
     def history_cmd(node: int = typer.Argument(..., help="node id"), server: Optional[str] = SERVER,
-                    token: Optional[str] = TOKEN, db: Optional[str] = DB, fmt: str = FORMAT) -> None:
+                    token: Optional[str] = TOKEN, db: Optional[str] = DB, fmt: ResultFormat = FORMAT,
+                    out: Optional[str] = OUT,
+                    events: bool = typer.Option(False, "--events", help="csv / parquet hold one table: write the "
+                                                "events instead of the versions (table and json show both)")) -> None:
         """Every version of a node, then the events behind them."""
-        def go():
-            with _Backend(server, token, db) as backend:
-                history = backend.history(node)
-            _emit(NODE_COLUMNS, [_version_row(v) for v in history.versions], fmt)
-            _emit(EVENT_COLUMNS, [_event_row(e) for e in history.events], fmt)
+        from urbansg.results import json_text, result_document, write_result, write_text
 
-        _run(go)
+        output_checked(fmt, out)
+        with _Backend(server, token, db) as backend:
+            history = backend.history(node)
+        versions = _table(NODE_COLUMNS, [_version_row(v) for v in history.versions])
+        caused_by = _table(EVENT_COLUMNS, [_event_row(e) for e in history.events])
+        if fmt is ResultFormat.json:
+            document = {"node_id": node, "versions": result_document(versions), "events": result_document(caused_by)}
+            write_text(json_text(document), out, sys.stdout)
+        elif fmt is ResultFormat.table:
+            write_text(format_tables(versions, caused_by), out, sys.stdout)
+        else:
+            write_result(caused_by if events else versions, fmt.value, out, sys.stdout)
 
     @app.command("events")
     def events_cmd(since: int = typer.Option(0, "--since", help="events of revisions after this one"),
                    until: Optional[int] = typer.Option(None, "--until", help="up to this revision (inclusive)"),
                    follow: bool = typer.Option(False, "--follow", help="keep printing new events (Ctrl-C ends)"),
                    server: Optional[str] = SERVER, token: Optional[str] = TOKEN, db: Optional[str] = DB,
-                   fmt: str = FORMAT) -> None:
+                   fmt: ResultFormat = FORMAT, out: Optional[str] = OUT) -> None:
         """Events of the scene graph between two revisions (or, with --follow, as they are written)."""
-        def go():
-            if follow:
-                _follow(server, token, db, since)
-                return
-            with _Backend(server, token, db) as backend:
-                _emit(EVENT_COLUMNS, [_event_row(e) for e in backend.events(since, until)], fmt)
+        output_checked(fmt, out)
+        if follow:
+            _follow(server, token, db, since)
+            return
+        with _Backend(server, token, db) as backend:
+            _emit(_table(EVENT_COLUMNS, [_event_row(e) for e in backend.events(since, until)]), fmt, out)
 
-        _run(go)
+
+def format_tables(*results) -> str:
+    from urbansg.results import format_result
+
+    return "\n".join(format_result(r, "table") for r in results)
 
 
 def _follow(server, token, db, since: int) -> None:
     """One CSV line per event as it arrives (a server streams them; a database is polled)."""
     import csv
 
-    writer = csv.writer(sys.stdout)
+    from urbansg.results import exact_text
+
+    writer = csv.writer(sys.stdout, lineterminator="\n")
     writer.writerow(EVENT_COLUMNS)
     sys.stdout.flush()
     try:
@@ -182,7 +195,7 @@ def _follow(server, token, db, since: int) -> None:
 
             with QueryClient(server, token) as client:
                 for event in client.subscribe_events(since):
-                    writer.writerow(_event_row(event))
+                    writer.writerow([exact_text(v) for v in _event_row(event)])
                     sys.stdout.flush()
         else:
             from api.queries import events_between
@@ -192,7 +205,7 @@ def _follow(server, token, db, since: int) -> None:
             with open_store(load_settings(db=db).db, read_only=True) as store:
                 while True:
                     for event in events_between(store, since):
-                        writer.writerow(_event_row(event))
+                        writer.writerow([exact_text(v) for v in _event_row(event)])
                         since = max(since, event.revision)
                     sys.stdout.flush()
                     time.sleep(0.5)

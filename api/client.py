@@ -8,7 +8,7 @@ import grpc
 
 from api import wire
 from api.queries import FindResult, NodeQuery
-from graph_store.readonly import QueryResult
+from urbansg.results import QueryResult
 from graph_store.records import GraphEvent, NodeHistory
 from urbansg.v1 import query_pb2, query_pb2_grpc
 

@@ -10,7 +10,7 @@ import math
 from dataclasses import dataclass
 
 from graph_store import queries as store_queries
-from graph_store.readonly import QueryResult
+from urbansg.results import QueryResult
 from graph_store.records import GraphEvent, NodeHistory, NodeVersion
 from graph_store.scene_reads import current_revision
 from urbansg.errors import NotFoundError, ValidationError

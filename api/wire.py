@@ -4,8 +4,8 @@ from __future__ import annotations
 import json
 
 from api.queries import FindResult, NodeMatch, NodeQuery
-from graph_store.readonly import QueryResult, _cell
 from graph_store.records import Box3, GraphEvent, NodeHistory, NodeVersion
+from urbansg.results import QueryResult, exact_text
 from urbansg.v1 import common_pb2, query_pb2
 
 
@@ -103,7 +103,7 @@ def history_of(msg: query_pb2.NodeHistoryResponse) -> NodeHistory:
 
 def sql_message(result: QueryResult) -> query_pb2.SqlResponse:
     return query_pb2.SqlResponse(columns=list(result.columns), truncated=result.truncated, rows=[
-        query_pb2.SqlRow(cells=[_cell(v) for v in row], nulls=[v is None for v in row]) for row in result.rows])
+        query_pb2.SqlRow(cells=[exact_text(v) for v in row], nulls=[v is None for v in row]) for row in result.rows])
 
 
 def sql_result_of(msg: query_pb2.SqlResponse) -> QueryResult:

@@ -39,9 +39,9 @@ def read_tum(path: str | Path) -> Trajectory:
 
 
 def write_tum(path: str | Path, stamps: np.ndarray, poses: np.ndarray) -> None:
+    """TUM lines at full precision: every number reads back to the same double."""
     quats = Rotation.from_matrix(np.asarray(poses)[:, :3, :3]).as_quat()
     with open(path, "w") as fh:
         fh.write("# t x y z qx qy qz qw\n")
         for t, T, q in zip(stamps, poses, quats):
-            x, y, z = T[:3, 3]
-            fh.write(f"{t:.6f} {x:.6f} {y:.6f} {z:.6f} {q[0]:.9f} {q[1]:.9f} {q[2]:.9f} {q[3]:.9f}\n")
+            fh.write(" ".join(repr(float(v)) for v in (t, *T[:3, 3], *q)) + "\n")

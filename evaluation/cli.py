@@ -5,6 +5,8 @@ from typing import Optional
 
 import typer
 
+from urbansg.cli_support import world_checked
+
 
 def eval_spec(world: str, seed: int, agents: int, frames: int, speed: float, blocks: int, width: int, height: int) -> str:
     if world == "procedural":
@@ -19,7 +21,7 @@ def eval_spec(world: str, seed: int, agents: int, frames: int, speed: float, blo
 def register(app: typer.Typer) -> None:
     @app.command("eval")
     def eval_cmd(
-        world: str = typer.Option("procedural", help="procedural | osm:FILE (e.g. osm:../shared/data/osm/oxford_2015.osm)"),
+        world: str = typer.Option("procedural", callback=world_checked, help="procedural | osm:FILE (e.g. osm:../shared/data/osm/oxford_2015.osm)"),
         seed: int = typer.Option(14, help="world and route seed"),
         agents: int = typer.Option(3, help="agents (all their combinations are evaluated)"),
         frames: int = typer.Option(200, help="LiDAR frames per agent (10 Hz)"),

@@ -8,7 +8,7 @@ from pathlib import Path
 import sqlalchemy as sa
 from sqlalchemy.engine import make_url
 
-from urbansg.errors import StoreError, StoreLockedError
+from urbansg.errors import DatabaseUnreachableError, StoreError, StoreLockedError
 
 
 DUCKDB_CHECKPOINT_THRESHOLD = "1GB"
@@ -56,9 +56,9 @@ def create_store_engine(url: str, *, read_only: bool = False) -> sa.Engine:
 def _duckdb_engine(url: str, *, read_only: bool) -> sa.Engine:
     path = duckdb_path(url)
     if path is not None:
+        if read_only and not Path(path).exists():  # a reader never creates anything
+            raise DatabaseUnreachableError(f"no database at {path}: create it with `urbansg db upgrade --db {url}`")
         Path(path).parent.mkdir(parents=True, exist_ok=True)
-        if read_only and not Path(path).exists():
-            raise StoreError(f"no database at {path}: create it with `urbansg db upgrade --db {url}`")
     config = {"allow_unsigned_extensions": "true"}
     if read_only:
         config["access_mode"] = "READ_ONLY"

@@ -44,7 +44,7 @@ def revision_of(connection: sa.Connection) -> str | None:
 
 
 def current_revision(url: str) -> str | None:
-    engine = create_store_engine(url)
+    engine = create_store_engine(url, read_only=True)
     try:
         with engine.connect() as connection:
             return revision_of(connection)

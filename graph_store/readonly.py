@@ -1,24 +1,14 @@
 """Read-only SQL for analysts: a read-only connection or transaction, a row limit, a statement timeout."""
 from __future__ import annotations
 
-import csv
-import io
-import json
 import threading
-from dataclasses import dataclass
 
 import sqlalchemy as sa
 
 from graph_store.engine import create_store_engine, dialect_of
 from graph_store.migrate import require_head
 from urbansg.errors import QueryFailedError, QueryTimeoutError, StoreError
-
-
-@dataclass(frozen=True)
-class QueryResult:
-    columns: tuple[str, ...]
-    rows: tuple[tuple, ...]
-    truncated: bool  # more rows existed than the limit
+from urbansg.results import Geometry, QueryResult
 
 
 def run_readonly_query(url: str, sql: str, *, max_rows: int = 10_000, timeout_s: float = 30.0) -> QueryResult:
@@ -50,13 +40,30 @@ def run_user_statement(conn: sa.Connection, sql: str, max_rows: int, timeout_s: 
         if not result.returns_rows:
             return QueryResult((), (), False)
         columns = tuple(result.keys())
+        spatial = _geometry_columns(conn, result.cursor.description, dialect)
         rows = result.fetchmany(max_rows + 1)
     except sa.exc.DBAPIError as exc:
         raise _user_error(exc, timeout_s) from exc
     finally:
         if timer is not None:
             timer.cancel()
-    return QueryResult(columns, tuple(tuple(r) for r in rows[:max_rows]), len(rows) > max_rows)
+    return QueryResult(columns, tuple(_with_geometry(tuple(r), spatial) for r in rows[:max_rows]), len(rows) > max_rows)
+
+
+def _geometry_columns(conn: sa.Connection, description, dialect: str) -> frozenset[int]:
+    """Which result columns hold geometry: DuckDB names the type; PostgreSQL gives the OID of PostGIS's type."""
+    if dialect == "postgresql":
+        oid = conn.exec_driver_sql("SELECT to_regtype('geometry')::oid").scalar()
+        return frozenset(i for i, d in enumerate(description) if oid is not None and d[1] == oid)
+    return frozenset(i for i, d in enumerate(description) if str(d[1]).upper() == "GEOMETRY")
+
+
+def _with_geometry(row: tuple, spatial: frozenset[int]) -> tuple:
+    """DuckDB hands geometry over as WKB bytes, psycopg as hex EWKB text: both become Geometry values."""
+    if not spatial:
+        return row
+    return tuple(Geometry(bytes.fromhex(v) if isinstance(v, str) else bytes(v)) if i in spatial and v is not None
+                 else v for i, v in enumerate(row))
 
 
 def _user_error(exc: sa.exc.DBAPIError, timeout_s: float) -> StoreError:
@@ -77,34 +84,3 @@ def user_error_of(error: BaseException, timeout_s: float) -> StoreError:
     if isinstance(error, (duckdb.IOException, duckdb.ConnectionException)) or state.startswith(_CURABLE_SQLSTATES):
         return StoreError(f"the database could not run the query ({message}); resend later")
     return QueryFailedError(f"query failed: {message}")
-
-
-def _cell(value) -> str:
-    if isinstance(value, (bytes, bytearray, memoryview)):
-        return f"<{len(bytes(value))} bytes>"
-    if isinstance(value, float):
-        return f"{value:.6g}"
-    return "" if value is None else str(value)
-
-
-def format_result(result: QueryResult, fmt: str = "table") -> str:
-    if fmt == "json":
-        records = [{c: (_cell(v) if isinstance(v, (bytes, bytearray, memoryview)) else v)
-                    for c, v in zip(result.columns, row)} for row in result.rows]
-        return json.dumps({"columns": result.columns, "rows": records, "truncated": result.truncated},
-                          default=str, indent=2) + "\n"
-    if fmt == "csv":
-        buffer = io.StringIO()
-        writer = csv.writer(buffer)
-        writer.writerow(result.columns)
-        writer.writerows([[_cell(v) for v in row] for row in result.rows])
-        return buffer.getvalue()
-    if fmt != "table":
-        raise StoreError(f"unknown format {fmt!r}: use table, csv or json")
-    cells = [list(result.columns)] + [[_cell(v) for v in row] for row in result.rows]
-    widths = [max(len(row[i]) for row in cells) for i in range(len(result.columns))]
-    lines = ["  ".join(c.ljust(w) for c, w in zip(row, widths)).rstrip() for row in cells]
-    if lines:
-        lines.insert(1, "  ".join("-" * w for w in widths))
-    footer = f"({len(result.rows)} rows{', truncated' if result.truncated else ''})"
-    return "\n".join(lines + [footer]) + "\n"

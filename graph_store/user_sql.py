@@ -21,7 +21,8 @@ import threading
 import sqlalchemy as sa
 from sqlalchemy.engine import make_url
 
-from graph_store.readonly import QueryResult, run_user_statement, user_error_of
+from graph_store.readonly import run_user_statement, user_error_of
+from urbansg.results import QueryResult
 from urbansg.errors import OverloadedError, SqlRefusedError, StoreError
 
 SQL_READER_ROLE = "urbansg_sql_reader"

@@ -22,18 +22,13 @@ def register(app: typer.Typer) -> None:
         """Simulate agents driving the world: scans, masks, detections and ground truth to --out."""
         from tqdm import tqdm
 
-        from datasets.base import DatasetError
         from datasets.spec import build_simulation
         from sim.output import write_run
 
         opts = {"agents": agents, "frames": frames, "cameras": cameras, "width": width, "height": height}
         if seed is not None:
             opts["seed"] = seed
-        try:
-            sim = build_simulation(dataset, trajectories=tuple(trajectory or ()), **opts)
-        except DatasetError as exc:
-            typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
-            raise typer.Exit(2)
+        sim = build_simulation(dataset, trajectories=tuple(trajectory or ()), **opts)
         with tqdm(total=sim.n_agents * sim.config.frames, unit="frame", desc="simulating") as bar:
             summary = write_run(sim, out, progress=bar.update)
         typer.echo(f"{summary.out}: {summary.agents} agents, {summary.frames} frames, {summary.points} points, "

@@ -52,7 +52,7 @@ def register(app: typer.Typer) -> None:
         from slam.export import export_trajectories
         from urbansg.config import load_settings
 
-        with open_store(load_settings(db=db).db, read_only=False) as store:
+        with open_store(load_settings(db=db).db, read_only=True) as store:
             paths = export_trajectories(store, out, _config(config))
         for name, path in paths.items():
             typer.echo(f"{name}: {path}")
@@ -67,7 +67,7 @@ def register(app: typer.Typer) -> None:
         from scenegraph.map_export import export_semantic_map
         from urbansg.config import load_settings
 
-        with open_store(load_settings(db=db).db) as store:
+        with open_store(load_settings(db=db).db, read_only=True) as store:
             result = export_semantic_map(store, out, as_of, voxel or None)
         typer.echo(f"{result.path}: {result.points} points from {result.keyframes} keyframes; points per class "
                    f"{result.classes}")

@@ -1,4 +1,4 @@
-"""The layers (docs/ARCHITECTURE.md), enforced: the ground floor imports nothing of the project; the algorithms load
+"""The layers (docs/ARCHITECTURE.md), enforced: the ground floor imports nothing of the project above it; the algorithms load
 no gRPC, no SQL and no store when imported (checked in a fresh interpreter, so transitive imports count); SQL lives in
 graph_store/ and migrations/, except in the modules listed below, which are known debts (issue 15) - the list may
 only shrink: a new module that imports a database library fails here."""
@@ -15,14 +15,15 @@ REPO = Path(__file__).resolve().parents[1]
 PROJECT = {"urbansg", "ingest", "slam", "graph_store", "api", "migrations", "sim", "datasets", "agent", "lidar",
            "scenegraph", "viz", "evaluation"}
 GROUND_FLOOR = ["urbansg/errors.py", "urbansg/vocabulary.py", "urbansg/config.py", "urbansg/geometry.py",
-                "graph_store/records.py"]
+                "urbansg/results.py", "graph_store/records.py"]
+GROUND_FLOOR_MODULES = {m[:-3].replace("/", ".") for m in GROUND_FLOOR}
 ALGORITHMS = ["lidar.registration", "lidar.degeneracy", "scenegraph.fusion", "scenegraph.roads", "scenegraph.tracks",
               "scenegraph.identity", "scenegraph.maplayer", "scenegraph.evaluate", "slam.scancontext",
               "slam.verification", "slam.posegraph", "slam.engine", "agent.odometry", "agent.projection",
               "agent.tracking", "agent.pipeline", "sim.run"]
 HEAVY = ("grpc", "sqlalchemy", "duckdb", "psycopg", "alembic", "graph_store.store", "ingest", "api")
 SQL_OUTSIDE_THE_STORE = {"evaluation/grid.py", "evaluation/report.py", "ingest/writer.py", "slam/export.py",
-                         "urbansg/demo.py", "viz/cli.py", "viz/render.py", "viz/viewer.py"}
+                         "urbansg/demo.py", "viz/render.py", "viz/viewer.py"}
 
 
 def _imports(path: Path) -> set[str]:
@@ -36,8 +37,9 @@ def _imports(path: Path) -> set[str]:
 
 
 @pytest.mark.parametrize("module", GROUND_FLOOR)
-def test_the_ground_floor_imports_nothing_of_the_project(module):
-    assert not {m for m in _imports(REPO / module) if m.split(".")[0] in PROJECT}
+def test_the_ground_floor_imports_nothing_of_the_project_above_it(module):
+    above = {m for m in _imports(REPO / module) if m.split(".")[0] in PROJECT and m not in GROUND_FLOOR_MODULES}
+    assert not above
 
 
 def test_the_algorithms_load_no_wire_no_sql_and_no_store():

@@ -1,22 +1,66 @@
 """The ``urbansg`` command line: a thin layer over library functions."""
 from __future__ import annotations
 
+import os
 import sys
 from typing import Optional
 
+import click
 import typer
+from typer.core import TyperGroup
 
-from urbansg.config import dump_settings, load_settings
+from urbansg.cli_support import ResultFormat, expected_error_message, output_checked, world_checked
 
-app = typer.Typer(no_args_is_help=True, add_completion=False, pretty_exceptions_show_locals=False, help="urbansg: collaborative urban scene graphs")
+
+class _Commands(TyperGroup):
+    """Every command runs inside one error handler: an expected failure (bad input or configuration, a database or
+    server that cannot be reached, a missing file) is one line on stderr and exit code 2; a traceback only with
+    --debug (or URBANSG_DEBUG=1), or for a real bug."""
+
+    def invoke(self, ctx: click.Context):
+        given = [*getattr(ctx, "_protected_args", ()), *ctx.args]  # click empties them while invoking
+        try:
+            return super().invoke(ctx)
+        except (click.exceptions.ClickException, click.exceptions.Exit, click.exceptions.Abort):
+            raise
+        except Exception as exc:
+            message = expected_error_message(exc, given=given)
+            if message is None or (ctx.obj or {}).get("debug") or os.environ.get("URBANSG_DEBUG") == "1":
+                raise
+            click.secho(f"error: {message}", err=True, fg="red")
+            ctx.exit(2)
+
+
+app = typer.Typer(cls=_Commands, no_args_is_help=True, add_completion=False, pretty_exceptions_show_locals=False,
+                  help="urbansg: collaborative urban scene graphs")
 db_app = typer.Typer(no_args_is_help=True, help="database schema management")
 app.add_typer(db_app, name="db")
 
+
+def _version(value: bool) -> None:
+    if value:
+        from importlib.metadata import PackageNotFoundError, version
+
+        try:
+            typer.echo(f"urbansg {version('urbansg')}")
+        except PackageNotFoundError:
+            typer.echo("urbansg (not installed: run `pip install -e .` or `make setup`)")
+        raise typer.Exit()
+
+
+@app.callback()
+def _main(ctx: typer.Context,
+          debug: bool = typer.Option(False, "--debug", help="show the traceback of a failure"),
+          version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
+                                       help="print the version and exit")) -> None:
+    ctx.obj = {"debug": debug}
 
 
 @app.command("config")
 def config_cmd() -> None:
     """Print the effective configuration (environment URBANSG_* applied)."""
+    from urbansg.config import dump_settings, load_settings
+
     typer.echo(dump_settings(load_settings()))
 
 
@@ -24,6 +68,7 @@ def config_cmd() -> None:
 def db_upgrade(db: Optional[str] = typer.Option(None, help="store URL (default: URBANSG_DB)")) -> None:
     """Create or upgrade the schema to the migration head."""
     from graph_store.migrate import upgrade_to_head
+    from urbansg.config import load_settings
 
     url = load_settings(db=db).db
     rev = upgrade_to_head(url)
@@ -34,6 +79,7 @@ def db_upgrade(db: Optional[str] = typer.Option(None, help="store URL (default: 
 def db_current(db: Optional[str] = typer.Option(None, help="store URL (default: URBANSG_DB)")) -> None:
     """Show the schema revision of a database and the head this code expects."""
     from graph_store.migrate import current_revision, head_revision
+    from urbansg.config import load_settings
 
     url = load_settings(db=db).db
     typer.echo(f"current: {current_revision(url)}  head: {head_revision()}")
@@ -46,6 +92,7 @@ def db_compact(db: Optional[str] = typer.Option(None, help="store URL (default: 
     """Re-cluster the current scene graph (graph_current_nodes) in Hilbert order: DuckDB's spatial queries skip
     storage by it; the server does this by itself when idle. PostgreSQL needs none (GiST index)."""
     from graph_store import open_store
+    from urbansg.config import load_settings
 
     url = load_settings(db=db).db
     with open_store(url) as store:
@@ -75,6 +122,7 @@ def serve_cmd(
 ) -> None:
     """Run the gRPC ingest server until SIGTERM/SIGINT (in-flight calls are drained)."""
     from ingest.server import run_server
+    from urbansg.config import load_settings
 
     settings = load_settings(db=db, listen=listen, tokens_file=tokens_file, insecure=insecure or None,
                              tls_cert=tls_cert, tls_key=tls_key, slam=slam, scenegraph=scenegraph)
@@ -85,22 +133,27 @@ def serve_cmd(
 def query_cmd(
     sql: str = typer.Argument(..., help="a read-only SQL statement"),
     db: Optional[str] = typer.Option(None, help="store URL (default: URBANSG_DB)"),
-    fmt: str = typer.Option("table", "--format", help="table | csv | json"),
-    max_rows: Optional[int] = typer.Option(None, help="row limit (default: URBANSG_QUERY__MAX_ROWS)"),
+    fmt: ResultFormat = typer.Option(ResultFormat.table, "--format",
+                                     help="table (rounded for reading; times exact) | csv | json (exact) | parquet"),
+    out: Optional[str] = typer.Option(None, "--out", help="write to this file instead of standard output"),
+    max_rows: Optional[int] = typer.Option(None, min=1, help="row limit (default: URBANSG_QUERY__MAX_ROWS)"),
 ) -> None:
     """Run read-only SQL against the store (read-only transaction, statement timeout)."""
-    from graph_store.readonly import format_result, run_readonly_query
+    from graph_store.readonly import run_readonly_query
+    from urbansg.config import load_settings
+    from urbansg.results import write_result
 
+    output_checked(fmt, out)
     settings = load_settings(db=db)
     result = run_readonly_query(settings.db, sql, max_rows=max_rows or settings.query.max_rows,
                                 timeout_s=settings.query.statement_timeout_s)
-    sys.stdout.write(format_result(result, fmt))
+    write_result(result, fmt.value, out, sys.stdout)
 
 
 @app.command("demo")
 def demo_cmd(
     agents: int = typer.Option(3, help="number of agent processes"),
-    world: str = typer.Option("procedural", help="procedural | osm:FILE (an OpenStreetMap extract)"),
+    world: str = typer.Option("procedural", callback=world_checked, help="procedural | osm:FILE (an OpenStreetMap extract)"),
     trajectory: Optional[list[str]] = typer.Option(None, help="TUM file agent i follows (repeatable); also its ground truth"),
     seed: Optional[int] = typer.Option(None, help="world and route seed (default: the demo's, 14)"),
     frames: Optional[int] = typer.Option(None, help="LiDAR frames per agent (10 Hz; default: the demo's, 600)"),
@@ -129,14 +182,8 @@ def _register_optional_commands() -> None:
 _register_optional_commands()
 
 def main() -> None:
-    """Entry point: known errors become one clear line and exit code 2, not a traceback."""
-    from urbansg.errors import UrbansgError
-
-    try:
-        app()
-    except UrbansgError as exc:
-        typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
-        sys.exit(2)
+    """Entry point (errors are handled by the command group, see _Commands)."""
+    app()
 
 
 if __name__ == "__main__":

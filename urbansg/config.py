@@ -11,6 +11,8 @@ from pathlib import Path
 from pydantic import BaseModel, Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from urbansg.errors import ConfigError
+
 
 class IngestSettings(BaseModel):
     """Limits and behaviour of the gRPC ingest tier (documented in proto/urbansg/v1/ingest.proto)."""
@@ -71,9 +73,23 @@ class Settings(BaseSettings):
 
 
 def load_settings(**overrides) -> Settings:
-    """Settings from the environment, with explicit overrides (e.g. CLI options) on top."""
+    """Settings from the environment, with explicit overrides (e.g. CLI options) on top; a bad value is a
+    ConfigError naming the setting and its URBANSG_* variable."""
+    from pydantic import ValidationError
+
     clean = {k: v for k, v in overrides.items() if v is not None}
-    return Settings(**clean)
+    try:
+        return Settings(**clean)
+    except ValidationError as exc:
+        raise ConfigError(_config_problem(exc)) from None
+
+
+def _config_problem(exc) -> str:
+    error = exc.errors()[0]
+    path = ".".join(str(p) for p in error["loc"])
+    variable = "URBANSG_" + "__".join(str(p).upper() for p in error["loc"])
+    more = f" (and {len(exc.errors()) - 1} more)" if len(exc.errors()) > 1 else ""
+    return f"bad configuration: {path} ({variable}): {error['msg']}, got {error.get('input')!r}{more}"
 
 
 def dump_settings(settings: Settings) -> str:

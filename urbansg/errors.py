@@ -95,3 +95,19 @@ class RunFailedError(UrbansgError):
     """A run a command started (the demo's server or agents) failed; the message says which and how."""
 
     grpc_code = "INTERNAL"
+
+
+class UsageError(UrbansgError):
+    """A command or call was used in a way that cannot work (options that do not fit together, a missing file)."""
+
+    grpc_code = "INVALID_ARGUMENT"
+
+
+class ConfigError(UrbansgError):
+    """The configuration (file or URBANSG_* variable) has a bad value; the message names the setting."""
+
+    grpc_code = "INVALID_ARGUMENT"
+
+
+class DatabaseUnreachableError(StoreError):
+    """The database cannot be reached (server down, wrong URL, a DuckDB file that does not exist)."""

@@ -106,7 +106,13 @@ def test_cli_against_the_server(served, monkeypatch):
                                       "--format", "json"])
     assert result.exit_code == 0, result.output
     got = [row["node_id"] for row in json.loads(result.output)["rows"]]
-    assert got == [m.node.node_id for m in find_nodes(server.store, NodeQuery(near=(50, 40), radius=30)).matches]
+    direct = find_nodes(server.store, NodeQuery(near=(50, 40), radius=30))
+    assert got == [m.node.node_id for m in direct.matches]
+    assert json.loads(result.output)["graph_revision"] == direct.revision  # one document, the revision inside
+    history = CliRunner().invoke(app, ["history", str(city.intersections[0]), "--server", address, "--format", "json"])
+    document = json.loads(history.output)  # versions and events in one document
+    assert document["node_id"] == city.intersections[0] and document["versions"]["rows"]
+    assert isinstance(document["versions"]["rows"][0]["attributes"], dict)
     bad = CliRunner().invoke(app, ["find", "--server", address, "--near", "1,2", "--radius", "-1"])
     assert bad.exit_code == 2 and "radius" in bad.output
     monkeypatch.setenv("URBANSG_TOKEN", TOKENS["a1"])

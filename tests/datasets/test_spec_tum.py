@@ -44,7 +44,8 @@ def test_tum_round_trip(tmp_path_factory, rows):
     for T, (x, y, z, yaw) in zip(poses, rows):
         T[:3, :3] = Rotation.from_euler("zyx", [yaw, 0.3, -0.2]).as_matrix()
         T[:3, 3] = [x, y, z]
-    stamps = np.arange(len(rows)) * 0.1
+    stamps = 1797430000.123456789 + np.arange(len(rows)) * 0.1000001  # stamps need every digit
     write_tum(path, stamps, poses)
     back = read_tum(path)
-    assert np.allclose(back.stamps, stamps) and np.allclose(back.poses, poses, atol=1e-5)
+    assert np.array_equal(back.stamps, stamps) and np.array_equal(back.poses[:, :3, 3], poses[:, :3, 3])  # exact
+    assert np.allclose(back.poses, poses, atol=1e-12)

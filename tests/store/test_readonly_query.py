@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from graph_store import open_store
-from graph_store.readonly import format_result, run_readonly_query
+from graph_store.readonly import run_readonly_query
+from urbansg.results import format_result
 from helpers import keyframe_record
 from urbansg.errors import StoreError
 
@@ -45,7 +46,8 @@ def test_formats(filled_url):
     result = run_readonly_query(filled_url, "SELECT agent_id, seq, scan_xyzi FROM keyframes ORDER BY seq LIMIT 2")
     table = format_result(result, "table")
     assert "agent_id" in table and "<1600 bytes>" in table and "(2 rows)" in table
-    assert format_result(result, "csv").splitlines()[1] == "a1,0,<1600 bytes>"
+    agent, seq, scan = format_result(result, "csv").splitlines()[1].split(",")
+    assert (agent, seq) == ("a1", "0") and bytes.fromhex(scan) == bytes(result.rows[0][2])  # binary as hex, whole
     assert json.loads(format_result(result, "json"))["rows"][1]["seq"] == 1
 
 
