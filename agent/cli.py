@@ -26,7 +26,7 @@ def register(app: typer.Typer) -> None:
         progress: bool = typer.Option(True, help="progress bar on stderr"),
     ) -> None:
         """Odometry, keyframes and open-vocabulary perception on each frame, streamed to --server."""
-        from agent.config import AgentConfig, dump_config as dump
+        from urbansg.core.agent_config import AgentConfig, dump_config as dump
 
         config = AgentConfig()
         if dump_config:
@@ -34,7 +34,7 @@ def register(app: typer.Typer) -> None:
             return
         if dry_run:
             from agent.runner import default_detector_kind, make_detector, run
-            from datasets.spec import open_dataset
+            from urbansg.sources.spec import open_dataset
 
             det = make_detector(detector or default_detector_kind(dataset), onnx_model, onnx_prompts)
             summary = run(open_dataset(dataset, agent=agent_index), config, det, None, start_at, max_frames, progress)

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from agent.vocabulary import kind_of
-from urbansg.geometry import inverse, transform_points
+from urbansg.core.geometry import inverse, transform_points
 
 # sim object kinds -> agent vocabulary kinds (parked cars are cars to the detector; not static here)
 SIM_STATIC_KINDS = {"tree": "tree", "pole": "pole", "traffic_sign": "traffic sign", "traffic_light": "traffic light"}

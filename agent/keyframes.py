@@ -5,8 +5,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agent.config import KeyframeConfig
-from urbansg.geometry import inverse, rotation_angle, translation_norm
+from urbansg.core.agent_config import KeyframeConfig
+from urbansg.core.geometry import inverse, rotation_angle, translation_norm
 
 
 @dataclass(frozen=True)

@@ -33,12 +33,12 @@ from dataclasses import dataclass, replace
 import numpy as np
 import small_gicp
 
-from agent.config import OdometryConfig
+from urbansg.core.agent_config import OdometryConfig
 from agent.preprocess import voxel_means
-from lidar.degeneracy import remap_degenerate
-from lidar.registration import (PreparedScan, RegistrationConfig, RegistrationResult, prepare_downsampled, register,
+from urbansg.lidar.degeneracy import remap_degenerate
+from urbansg.lidar.registration import (PreparedScan, RegistrationConfig, RegistrationResult, prepare_downsampled, register,
                                 register_to_voxel_map)
-from urbansg.geometry import inverse, orthonormalized, rotation_angle, translation_norm
+from urbansg.core.geometry import inverse, orthonormalized, rotation_angle, translation_norm
 
 
 _WARMUP_FRAMES = 5  # accepted registrations before the constant-velocity prediction is trusted along weak directions

@@ -16,7 +16,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from agent.config import AgentConfig
+from urbansg.core.agent_config import AgentConfig
 from agent.detectors.base import Detector
 from agent.keyframes import Keyframe, KeyframeSelector
 from agent.odometry import LidarOdometry, OdometryResult
@@ -25,8 +25,8 @@ from agent.projection import ObjectObservation, observe, project_cloud, transfor
 from agent.sink import DynamicSighting, Sink
 from agent.tracking import ByteTracker, rotation_homography
 from agent.vocabulary import Role, role_of, semantic_class_of
-from datasets.base import Frame
-from urbansg.geometry import inverse
+from urbansg.sources.base import Frame
+from urbansg.core.geometry import inverse
 
 
 @dataclass(frozen=True)

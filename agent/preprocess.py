@@ -16,7 +16,7 @@ from functools import cached_property
 import numpy as np
 import small_gicp
 
-from agent.config import PreprocessConfig
+from urbansg.core.agent_config import PreprocessConfig
 
 
 @dataclass(frozen=True, eq=False)

@@ -17,9 +17,9 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from agent.config import ProjectionConfig
+from urbansg.core.agent_config import ProjectionConfig
 from agent.vocabulary import Role, kind_of, role_of
-from datasets.base import CameraFrame, Detection2D
+from urbansg.sources.base import CameraFrame, Detection2D
 
 MIN_BOX_SIDE_M = 0.05  # the wire requires sizes > 0; a pole's points can be collinear in x-y
 

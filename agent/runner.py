@@ -8,11 +8,11 @@ from typing import Callable, Iterator
 
 import numpy as np
 
-from agent.config import AgentConfig
+from urbansg.core.agent_config import AgentConfig
 from agent.detectors.base import Detector, DetectorError
 from agent.pipeline import AgentPipeline, FrameResult
 from agent.sink import Sink
-from datasets.base import Frame, FrameSource
+from urbansg.sources.base import Frame, FrameSource
 
 
 @dataclass

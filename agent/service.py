@@ -5,11 +5,11 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 
-from agent.config import AgentConfig
+from urbansg.core.agent_config import AgentConfig
 from agent.runner import RunSummary, default_detector_kind, make_detector, run
 from agent.streaming import GrpcSink, choose_time_offset
 from ingest.transforms_client import TransformsFollower, WorldTransform
-from datasets.spec import open_dataset
+from urbansg.sources.spec import open_dataset
 from ingest.client import AgentClient, ClientStats
 
 log = logging.getLogger(__name__)

@@ -17,7 +17,7 @@ from agent.keyframes import Keyframe
 from agent.projection import ObjectObservation
 from agent.sink import DynamicSighting
 from ingest.client import AgentClient
-from urbansg.geometry import yaw_quaternion
+from urbansg.core.geometry import yaw_quaternion
 from urbansg.v1 import common_pb2, ingest_pb2
 
 MAX_LABEL_CHARS = 200

@@ -19,8 +19,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from agent.config import TrackingConfig
-from datasets.base import Detection2D
+from urbansg.core.agent_config import TrackingConfig
+from urbansg.sources.base import Detection2D
 
 
 def iou_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""The agent's use of the one vocabulary (urbansg.vocabulary): which detections become static observations, which
+"""The agent's use of the one vocabulary (urbansg.core.vocabulary): which detections become static observations, which
 go through the 2-D tracker, which only label points, and the SemanticKITTI class of a label's points (for the
 semantic map layer). The words and their classes are the server's, so nothing the agent tracks is dropped there."""
 from __future__ import annotations
@@ -6,8 +6,8 @@ from __future__ import annotations
 from enum import Enum
 from functools import lru_cache
 
-from datasets import classes
-from urbansg.vocabulary import DYNAMIC, STATIC, canonical_label, normalise
+from urbansg.core import classes
+from urbansg.core.vocabulary import DYNAMIC, STATIC, canonical_label, normalise
 
 __all__ = ["Role", "SEMANTIC_CLASS", "kind_of", "normalise", "role_of", "semantic_class_of"]
 

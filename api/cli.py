@@ -38,7 +38,7 @@ class _Backend:
             self.client = QueryClient(server, token if token is not None else os.environ.get("URBANSG_TOKEN", ""))
         else:
             from graph_store import open_store
-            from urbansg.config import load_settings
+            from urbansg.core.config import load_settings
 
             self.store = open_store(load_settings(db=db).db, read_only=True)
 
@@ -81,14 +81,14 @@ def _event_row(e) -> tuple:
 
 
 def _table(columns, rows):
-    from urbansg.results import QueryResult
+    from urbansg.core.results import QueryResult
 
     return QueryResult(tuple(columns), tuple(rows), False)
 
 
 def _emit(result, fmt: ResultFormat, out: str | None, **extra) -> None:
     """One result in one format; JSON carries ``extra`` (e.g. the graph revision) in the same document."""
-    from urbansg.results import json_text, result_document, write_result, write_text
+    from urbansg.core.results import json_text, result_document, write_result, write_text
 
     if fmt is ResultFormat.json:
         write_text(json_text(result_document(result, **extra)), out, sys.stdout)
@@ -144,7 +144,7 @@ def register(app: typer.Typer) -> None:
                     events: bool = typer.Option(False, "--events", help="csv / parquet hold one table: write the "
                                                 "events instead of the versions (table and json show both)")) -> None:
         """Every version of a node, then the events behind them."""
-        from urbansg.results import json_text, result_document, write_result, write_text
+        from urbansg.core.results import json_text, result_document, write_result, write_text
 
         output_checked(fmt, out)
         with _Backend(server, token, db) as backend:
@@ -175,7 +175,7 @@ def register(app: typer.Typer) -> None:
 
 
 def format_tables(*results) -> str:
-    from urbansg.results import format_result
+    from urbansg.core.results import format_result
 
     return "\n".join(format_result(r, "table") for r in results)
 
@@ -184,7 +184,7 @@ def _follow(server, token, db, since: int) -> None:
     """One CSV line per event as it arrives (a server streams them; a database is polled)."""
     import csv
 
-    from urbansg.results import exact_text
+    from urbansg.core.results import exact_text
 
     writer = csv.writer(sys.stdout, lineterminator="\n")
     writer.writerow(EVENT_COLUMNS)
@@ -200,7 +200,7 @@ def _follow(server, token, db, since: int) -> None:
         else:
             from api.queries import events_between
             from graph_store import open_store
-            from urbansg.config import load_settings
+            from urbansg.core.config import load_settings
 
             with open_store(load_settings(db=db).db, read_only=True) as store:
                 while True:

@@ -8,8 +8,8 @@ import grpc
 
 from api import wire
 from api.queries import FindResult, NodeQuery
-from urbansg.results import QueryResult
-from graph_store.records import GraphEvent, NodeHistory
+from urbansg.core.results import QueryResult
+from urbansg.core.records import GraphEvent, NodeHistory
 from urbansg.v1 import query_pb2, query_pb2_grpc
 
 

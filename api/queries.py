@@ -10,10 +10,10 @@ import math
 from dataclasses import dataclass
 
 from graph_store import queries as store_queries
-from urbansg.results import QueryResult
-from graph_store.records import GraphEvent, NodeHistory, NodeVersion
+from urbansg.core.results import QueryResult
+from urbansg.core.records import GraphEvent, NodeHistory, NodeVersion
 from graph_store.scene_reads import current_revision
-from urbansg.errors import NotFoundError, ValidationError
+from urbansg.core.errors import NotFoundError, ValidationError
 
 MAX_LIMIT = 100_000
 MAX_K = 10_000

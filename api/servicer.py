@@ -8,7 +8,7 @@ import grpc
 
 from api import queries, wire
 from ingest.auth import Authenticator
-from urbansg.errors import UrbansgError
+from urbansg.core.errors import UrbansgError
 from urbansg.v1 import query_pb2, query_pb2_grpc
 
 log = logging.getLogger(__name__)
@@ -37,7 +37,7 @@ class QueryServicer(query_pb2_grpc.QueryServiceServicer):
                    "queries need a READ token (a '*name=token' entry of URBANSG_TOKENS); this token may only write")
 
     def _call(self, context, fn, *args, **kwargs):
-        """Run ``fn``, answering the project's errors with the status urbansg.errors gives them (the field in
+        """Run ``fn``, answering the project's errors with the status urbansg.core.errors gives them (the field in
         trailing metadata)."""
         try:
             return fn(*args, **kwargs)

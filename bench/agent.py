@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from agent.config import AgentConfig, OdometryConfig, PerceptionConfig, PreprocessConfig
+from urbansg.core.agent_config import AgentConfig, OdometryConfig, PerceptionConfig, PreprocessConfig
 from agent.detectors.semantic_kitti import LabelDetector
 from agent.detectors.sim import SimulatedDetector
 from agent.runner import run
@@ -106,8 +106,8 @@ def measure(name: str, frames: Frames, detector, repeats: int = 3) -> dict[str, 
 
 
 def speed(sim_frames: int, repeats: int = 3) -> dict:
-    from datasets.kitti import KittiSequence
-    from datasets.spec import open_dataset
+    from urbansg.sources.kitti import KittiSequence
+    from urbansg.sources.spec import open_dataset
 
     results = {}
     for seq in ("07", "09"):  # separate drives: each through its own pipeline
@@ -125,7 +125,7 @@ def speed(sim_frames: int, repeats: int = 3) -> dict:
 
 
 def evaluate(drift_frames: int, quality_frames: int) -> dict:
-    from datasets.spec import open_dataset
+    from urbansg.sources.spec import open_dataset
 
     out = {}
     if drift_frames > 0:
@@ -141,7 +141,7 @@ def drift(drift_frames: int) -> dict:
     from evo.core.trajectory import PosePath3D
 
     from agent.evaluation import endpoint_drift
-    from datasets.spec import open_dataset
+    from urbansg.sources.spec import open_dataset
 
     source = open_dataset(OXFORD, agent=0, agents=1, frames=drift_frames, cameras=0)
     gt, results = [], []

@@ -22,14 +22,14 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.detector import instance_views
+from urbansg.sources.sim.detector import instance_views
 
 
 class _Legacy:
     """The simulator's frame before issue 14 (sim/run.py, sim/lidar.py, sim/camera.py, sim/raycast.py)."""
 
     def __init__(self, sim) -> None:
-        from sim.raycast import _Scene
+        from urbansg.sources.sim.raycast import _Scene
 
         self.sim = sim
         self.static = sim.caster.static
@@ -61,7 +61,7 @@ class _Legacy:
         return t_hit, semantic, instance, cos_inc
 
     def sweep(self, T_world_lidar, t, rng):
-        from datasets.classes import pack_labels
+        from urbansg.core.classes import pack_labels
 
         m, lidar = self.sim.lidar.model, self.sim.lidar
         dirs_w = (self.lidar_dirs @ T_world_lidar[:3, :3].T).astype(np.float32)
@@ -138,7 +138,7 @@ def _measure(sim, frames: list[tuple[int, int]], rounds: int) -> dict:
 
 
 def main(argv=None) -> dict:
-    from datasets.spec import build_simulation
+    from urbansg.sources.spec import build_simulation
 
     ap = argparse.ArgumentParser()
     default_osm = Path(os.environ.get("URBANSG_DATA", Path(__file__).resolve().parents[2] / "shared" / "data")) / "osm" / "oxford_2015.osm"

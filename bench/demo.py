@@ -25,7 +25,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--out", default=None, help="keep the (last) run's output here instead of a scratch folder")
     args = parser.parse_args(argv)
 
-    from datasets.spec import build_simulation
+    from urbansg.sources.spec import build_simulation
     from urbansg.demo import DemoConfig, run_demo
 
     config = DemoConfig(**({"frames": args.frames} if args.frames else {}))

@@ -24,11 +24,11 @@ from pathlib import Path
 
 import numpy as np
 
-from agent.config import OdometryConfig, PreprocessConfig
+from urbansg.core.agent_config import OdometryConfig, PreprocessConfig
 from agent.evaluation import endpoint_drift
 from agent.odometry import LidarOdometry
 from agent.preprocess import preprocess
-from urbansg.geometry import inverse
+from urbansg.core.geometry import inverse
 
 DATA = Path(os.environ.get("URBANSG_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
 OXFORD_OSM = DATA / "osm" / "oxford_2015.osm"
@@ -73,14 +73,14 @@ def variants() -> dict[str, OdometryConfig]:
 
 def sweeps(scenario: Scenario, preprocess_config: PreprocessConfig) -> tuple[list[np.ndarray], list[float], list]:
     """(0.2 m voxels per sweep, stamps, ground-truth poses), simulated once and cached."""
-    sim_sources = b"".join((Path(__file__).parents[1] / "sim" / f).read_bytes() for f in ("routes.py", "run.py", "lidar.py"))
+    sim_sources = b"".join((Path(__file__).parents[1] / "urbansg" / "sources" / "sim" / f).read_bytes() for f in ("routes.py", "run.py", "lidar.py"))
     key = hashlib.sha1(f"{scenario.spec}|{scenario.agent}|{preprocess_config.model_dump_json()}".encode()
                        + sim_sources).hexdigest()
     path = CACHE / f"{key[:16]}.npz"
     if path.exists():
         z = np.load(path)
         return [z[f"v{k}"] for k in range(len(z["stamps"]))], list(z["stamps"]), list(z["gt"])
-    from datasets.spec import open_dataset
+    from urbansg.sources.spec import open_dataset
 
     voxels, stamps, gt = [], [], []
     source = open_dataset(scenario.spec, agent=scenario.agent, cameras=0)

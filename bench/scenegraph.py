@@ -20,7 +20,7 @@ import numpy as np
 
 from graph_store import open_store
 from graph_store.migrate import upgrade_to_head
-from graph_store.records import (
+from urbansg.core.records import (
     AgentTransformRecord, Box3, KeyframePoseRecord, KeyframeRecord, ObservationBatchRecord, StaticObservationRecord,
 )
 from scenegraph.builder import SceneGraphBuilder

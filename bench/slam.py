@@ -17,9 +17,9 @@ import numpy as np
 
 from slam import scancontext as sc
 from slam.candidates import ScanContextIndex
-from slam.config import SlamConfig
+from urbansg.core.slam_config import SlamConfig
 from slam.posegraph import PoseGraph
-from urbansg.geometry import pose_from_xy_yaw
+from urbansg.core.geometry import pose_from_xy_yaw
 
 
 def _stats(samples) -> tuple[float, float]:

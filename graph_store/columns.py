@@ -5,7 +5,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from urbansg.geometry import matrix_from_tq, tq_from_matrix
+from urbansg.core.geometry import matrix_from_tq, tq_from_matrix
 
 POSE_FIELDS = ("tx", "ty", "tz", "qw", "qx", "qy", "qz")
 BOX_FIELDS = ("box_cx", "box_cy", "box_cz", "box_sx", "box_sy", "box_sz", "box_qw", "box_qx", "box_qy", "box_qz")

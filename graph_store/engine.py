@@ -8,7 +8,7 @@ from pathlib import Path
 import sqlalchemy as sa
 from sqlalchemy.engine import make_url
 
-from urbansg.errors import DatabaseUnreachableError, StoreError, StoreLockedError
+from urbansg.core.errors import DatabaseUnreachableError, StoreError, StoreLockedError
 
 
 DUCKDB_CHECKPOINT_THRESHOLD = "1GB"

@@ -12,7 +12,7 @@ from alembic.script import ScriptDirectory
 
 import migrations
 from graph_store.engine import create_store_engine, normalise_url
-from urbansg.errors import SchemaVersionError
+from urbansg.core.errors import SchemaVersionError
 
 
 

@@ -14,7 +14,7 @@ from functools import lru_cache
 import sqlalchemy as sa
 
 from graph_store.columns import BOX_FIELDS
-from graph_store.records import Box3, NodeVersion
+from urbansg.core.records import Box3, NodeVersion
 from graph_store.scene_reads import CURRENT_REVISION_SQL, _json, _open_as_of
 
 Point2 = tuple[float, float]

@@ -7,8 +7,8 @@ import sqlalchemy as sa
 
 from graph_store.engine import create_store_engine, dialect_of
 from graph_store.migrate import require_head
-from urbansg.errors import QueryFailedError, QueryTimeoutError, StoreError
-from urbansg.results import Geometry, QueryResult
+from urbansg.core.errors import QueryFailedError, QueryTimeoutError, StoreError
+from urbansg.core.results import Geometry, QueryResult
 
 
 def run_readonly_query(url: str, sql: str, *, max_rows: int = 10_000, timeout_s: float = 30.0) -> QueryResult:

@@ -15,7 +15,7 @@ import numpy as np
 import sqlalchemy as sa
 
 from graph_store.columns import POSE_FIELDS, pose_from_row
-from graph_store.records import Box3
+from urbansg.core.records import Box3
 
 _OBS_COLUMNS = ("obs_id, agent_id, keyframe_seq, kind, label, score, camera_id, track_instance_id, obs_stamp, "
                 "x, y, z, box_cx, box_cy, box_cz, box_sx, box_sy, box_sz, box_qw, box_qx, box_qy, box_qz")

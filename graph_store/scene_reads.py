@@ -6,8 +6,8 @@ from dataclasses import replace
 
 import sqlalchemy as sa
 
-from graph_store.records import Box3, EdgeVersion, GraphDiff, GraphEvent, GraphRevisionInfo, NodeHistory, NodeVersion
-from urbansg.errors import NotFoundError
+from urbansg.core.records import Box3, EdgeVersion, GraphDiff, GraphEvent, GraphRevisionInfo, NodeHistory, NodeVersion
+from urbansg.core.errors import NotFoundError
 
 _NODE_SELECT = "SELECT v.*, n.layer, n.kind FROM graph_node_versions v JOIN graph_nodes n USING (node_id)"
 

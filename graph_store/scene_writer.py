@@ -14,9 +14,9 @@ import sqlalchemy as sa
 from graph_store import backends, current_nodes
 from graph_store.bulk import bulk_insert
 from graph_store.columns import box_columns
-from graph_store.records import Box3
+from urbansg.core.records import Box3
 from graph_store.scene_reads import row_to_version
-from urbansg.errors import InvariantError, NotFoundError
+from urbansg.core.errors import InvariantError, NotFoundError
 
 EVENT_KINDS = frozenset({"create", "update", "merge", "split", "retransform", "delete"})
 _ID_BLOCK = 256

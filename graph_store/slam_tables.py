@@ -18,7 +18,7 @@ from graph_store import backends
 from graph_store.bulk import bulk_insert
 from graph_store.store import insert_pose_revision
 from graph_store.columns import POSE_FIELDS, pose_columns, pose_from_row
-from graph_store.records import AgentTransformRecord, KeyframePoseRecord
+from urbansg.core.records import AgentTransformRecord, KeyframePoseRecord
 
 
 @dataclass(frozen=True)

@@ -23,13 +23,13 @@ from graph_store.bulk import bulk_insert
 from graph_store.columns import POSE_FIELDS, box_columns, pose_columns, pose_from_row
 from graph_store.engine import create_store_engine, dialect_of, duckdb_path, normalise_url
 from graph_store.migrate import require_head
-from graph_store.records import (
+from urbansg.core.records import (
     AgentRecord, AgentTransformRecord, KeyframePoseRecord, KeyframeRecord, ObservationBatchRecord,
     PoseRevisionRecord, WriteOutcome, WriteStatus,
 )
 from graph_store import current_nodes, scene_reads
 from graph_store.scene_writer import GraphRevisionWriter
-from urbansg.errors import NotFoundError, StoreError
+from urbansg.core.errors import NotFoundError, StoreError
 
 log = logging.getLogger(__name__)
 

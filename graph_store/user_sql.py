@@ -22,8 +22,8 @@ import sqlalchemy as sa
 from sqlalchemy.engine import make_url
 
 from graph_store.readonly import run_user_statement, user_error_of
-from urbansg.results import QueryResult
-from urbansg.errors import OverloadedError, SqlRefusedError, StoreError
+from urbansg.core.results import QueryResult
+from urbansg.core.errors import OverloadedError, SqlRefusedError, StoreError
 
 SQL_READER_ROLE = "urbansg_sql_reader"
 CURSOR_NAME = "urbansg_user_sql"

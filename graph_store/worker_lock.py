@@ -19,7 +19,7 @@ from typing import Iterator
 import sqlalchemy as sa
 
 from graph_store.engine import duckdb_path
-from urbansg.errors import WorkerLockedError
+from urbansg.core.errors import WorkerLockedError
 
 log = logging.getLogger(__name__)
 

@@ -20,7 +20,7 @@ import grpc
 from google.protobuf.message import DecodeError
 
 from ingest.auth import Authenticator, bearer_token
-from urbansg.config import IngestSettings
+from urbansg.core.config import IngestSettings
 
 OPEN_METHOD_PREFIXES = ("/grpc.health.v1.Health/", "/grpc.reflection.")
 LONG_LIVED_METHODS = frozenset({"/urbansg.v1.TransformsService/Subscribe", "/urbansg.v1.QueryService/SubscribeEvents"})

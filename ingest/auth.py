@@ -14,8 +14,8 @@ from pathlib import Path
 
 import grpc
 
-from urbansg.config import Settings
-from urbansg.errors import UrbansgError
+from urbansg.core.config import Settings
+from urbansg.core.errors import UrbansgError
 
 AGENT_SCOPES = frozenset({"ingest", "transforms"})
 READER_SCOPES = frozenset({"read", "transforms"})

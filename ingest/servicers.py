@@ -14,14 +14,14 @@ from dataclasses import dataclass
 
 import grpc
 
-from graph_store.records import WriteStatus
+from urbansg.core.records import WriteStatus
 from graph_store.store import Store
 from ingest import validate
 from ingest.auth import Authenticator, Principal
 from ingest.wire import limits_message, pose_revision_message
 from ingest.writer import IngestWriter, refused_for_its_data, store_refusal
-from urbansg.config import IngestSettings
-from urbansg.errors import OverloadedError, UrbansgError, ValidationError
+from urbansg.core.config import IngestSettings
+from urbansg.core.errors import OverloadedError, UrbansgError, ValidationError
 from urbansg.v1 import ingest_pb2, ingest_pb2_grpc, transforms_pb2, transforms_pb2_grpc
 
 log = logging.getLogger(__name__)
@@ -49,7 +49,7 @@ class Answer:
 
 
 def answer_for(error: UrbansgError, hint: str = "") -> Answer:
-    """The answer to one of the project's errors: its status (urbansg.errors), message and field."""
+    """The answer to one of the project's errors: its status (urbansg.core.errors), message and field."""
     return Answer(getattr(grpc.StatusCode, error.grpc_code), f"{error}{hint}", error.field)
 
 

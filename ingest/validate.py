@@ -1,6 +1,6 @@
 """Protobuf messages -> store records, refusing anything malformed with the field it concerns.
 
-Pure functions: no gRPC, no SQL. Every check raises urbansg.errors.ValidationError naming the
+Pure functions: no gRPC, no SQL. Every check raises urbansg.core.errors.ValidationError naming the
 dotted field path, so the servicer can answer INVALID_ARGUMENT / RESOURCE_EXHAUSTED / OUT_OF_RANGE.
 Whatever passes here must also fit the store (integer column widths, text without NUL), so that a store
 error on an ingest write means the store is in trouble, not the message.
@@ -14,12 +14,12 @@ import struct
 
 import numpy as np
 
-from graph_store.records import (
+from urbansg.core.records import (
     Box3, DynamicObservationRecord, KeyframeRecord, ObservationBatchRecord, StaticObservationRecord,
 )
-from urbansg.config import IngestSettings
-from urbansg.errors import ValidationError
-from urbansg.geometry import matrix_from_tq, rotation_error
+from urbansg.core.config import IngestSettings
+from urbansg.core.errors import ValidationError
+from urbansg.core.geometry import matrix_from_tq, rotation_error
 
 # Always used with fullmatch: "^...$" with match() also accepts a trailing "\n", a distinct agent in the store.
 AGENT_ID = re.compile(r"[A-Za-z0-9_.-]{1,64}")

@@ -3,8 +3,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from graph_store.records import PoseRevisionRecord
-from urbansg.config import IngestSettings
+from urbansg.core.records import PoseRevisionRecord
+from urbansg.core.config import IngestSettings
 from urbansg.v1 import common_pb2, ingest_pb2, transforms_pb2
 
 

@@ -20,9 +20,9 @@ import psycopg
 import pyarrow as pa
 import sqlalchemy as sa
 
-from graph_store.records import KeyframeRecord, WriteOutcome
+from urbansg.core.records import KeyframeRecord, WriteOutcome
 from graph_store.store import Store
-from urbansg.errors import OverloadedError, ValidationError
+from urbansg.core.errors import OverloadedError, ValidationError
 
 log = logging.getLogger(__name__)
 IDLE_CHECKPOINT_S = 1.0  # checkpoint after this long without writes

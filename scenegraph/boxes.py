@@ -14,8 +14,8 @@ from functools import cached_property
 
 import numpy as np
 
-from graph_store.records import Box3
-from urbansg.geometry import yaw_quaternion
+from urbansg.core.records import Box3
+from urbansg.core.geometry import yaw_quaternion
 
 
 @dataclass(frozen=True)

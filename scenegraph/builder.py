@@ -28,7 +28,7 @@ from graph_store.worker_lock import worker_lock
 from scenegraph.builder_state import (BuilderState, keyframe_infos, keyframe_maps, loop_links, moved, restore,
                                       static_observation, tracks_of)
 from scenegraph.builder_sync import LazyRevision, sync_links, sync_map, sync_roads, sync_tracks, write_fusion_diff
-from scenegraph.config import SceneGraphConfig
+from urbansg.core.scenegraph_config import SceneGraphConfig
 from scenegraph.roads import build_road_graph
 
 log = logging.getLogger(__name__)

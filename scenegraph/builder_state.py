@@ -16,15 +16,15 @@ import numpy as np
 
 from graph_store import scene_inputs as inputs
 from graph_store import scene_reads
-from graph_store.records import Box3
+from urbansg.core.records import Box3
 from graph_store.scene_inputs import BuilderProgress, ObservationRow
-from scenegraph.config import BuilderParams, SceneGraphConfig
+from urbansg.core.scenegraph_config import BuilderParams, SceneGraphConfig
 from scenegraph.fusion import FusionState, StaticObservation
 from scenegraph.labels import DYNAMIC, STATIC, canonical_label
 from scenegraph.maplayer import KeyframeInfo, LoopLink, MapLayerState, semantic_histogram
 from scenegraph.roads import Intersection, IntersectionDiff, Road, RoadGraph
 from scenegraph.tracks import DynamicObservation, Track, build_tracks
-from urbansg.errors import InvariantError
+from urbansg.core.errors import InvariantError
 
 TrackKey = tuple  # (agent, tracker instance id, camera)
 SegmentKey = tuple  # (TrackKey, segment)

@@ -14,7 +14,7 @@ import bisect
 import numpy as np
 
 from scenegraph.builder_state import BuilderState, track_fields
-from scenegraph.config import TrackParams
+from urbansg.core.scenegraph_config import TrackParams
 from scenegraph.identity import FusedObject, FusionDiff
 from scenegraph.links import RoadLinker
 from scenegraph.maplayer import keyframe_fields, neighbours

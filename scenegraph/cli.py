@@ -20,7 +20,7 @@ def register(app: typer.Typer) -> None:
         import signal
         import threading
 
-        from urbansg.config import load_settings
+        from urbansg.core.config import load_settings
 
         logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
         url = load_settings(db=db).db

@@ -28,7 +28,7 @@ from scipy.optimize import linear_sum_assignment
 from scipy.spatial.distance import cdist
 
 from scenegraph.boxes import GroundBox, iou
-from scenegraph.config import EvalParams
+from urbansg.core.scenegraph_config import EvalParams
 
 
 @dataclass(frozen=True)
@@ -204,7 +204,7 @@ def dynamic_track_scores(tracks: list[TrackToScore], actors, follow_m: float = T
     the actor's position at the observation times, when that median is below ``follow_m``; otherwise it is a false
     track. The track's state is right when it agrees with the actor's ground-truth motion extent over the track's
     time span (first to last observation) under the tracks' own rule: parked below ``parked_motion_m`` (8 m)."""
-    from scenegraph.config import TrackParams
+    from urbansg.core.scenegraph_config import TrackParams
 
     parked_motion_m = TrackParams().parked_motion_m if parked_motion_m is None else parked_motion_m
     actors = list(actors)

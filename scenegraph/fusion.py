@@ -29,12 +29,12 @@ from typing import Hashable, Iterable, Mapping
 
 import numpy as np
 
-from graph_store.records import Box3
+from urbansg.core.records import Box3
 from scenegraph.boxes import (GroundBox, box_from_world_points, box_in_world, fuse_boxes, overlap_ratio,
                               rectangle_heading)
-from scenegraph.config import FusionParams
+from urbansg.core.scenegraph_config import FusionParams
 from scenegraph.identity import FusedObject, FusionDiff, resolve_identities
-from urbansg.errors import ValidationError
+from urbansg.core.errors import ValidationError
 
 
 @dataclass(frozen=True)

@@ -20,7 +20,7 @@ from collections import defaultdict
 from dataclasses import dataclass, field
 from typing import Callable
 
-from graph_store.records import Box3
+from urbansg.core.records import Box3
 from scenegraph.boxes import GroundBox
 
 EVENT_ORDER = ("merge", "split", "create", "update", "retransform", "delete")

@@ -1,9 +1,9 @@
-"""The scene graph's view of the one vocabulary (urbansg.vocabulary): classes that become objects or tracks."""
+"""The scene graph's view of the one vocabulary (urbansg.core.vocabulary): classes that become objects or tracks."""
 from __future__ import annotations
 
-from urbansg.vocabulary import CLASSES as _ALL
-from urbansg.vocabulary import DYNAMIC, OTHER, STATIC, CanonicalLabel, normalise, synonyms_of
-from urbansg.vocabulary import canonical_label as _canonical_label
+from urbansg.core.vocabulary import CLASSES as _ALL
+from urbansg.core.vocabulary import DYNAMIC, OTHER, STATIC, CanonicalLabel, normalise, synonyms_of
+from urbansg.core.vocabulary import canonical_label as _canonical_label
 
 CLASSES = {cls: entry for cls, entry in _ALL.items() if entry[0] != OTHER}  # the classes that make nodes
 

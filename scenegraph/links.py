@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from scenegraph.config import TrackParams
+from urbansg.core.scenegraph_config import TrackParams
 from scenegraph.roads import RoadGraph
 
 

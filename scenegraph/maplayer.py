@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from datasets.classes import CLASS_NAMES, unpack_labels
+from urbansg.core.classes import CLASS_NAMES, unpack_labels
 
 KeyframeKey = tuple[str, int]  # (agent_id, seq)
 

@@ -52,7 +52,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
 
-from scenegraph.config import RoadParams
+from urbansg.core.scenegraph_config import RoadParams
 from scenegraph.dbscan import dbscan
 
 

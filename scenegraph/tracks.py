@@ -27,7 +27,7 @@ import numpy as np
 from scipy.spatial import ConvexHull, QhullError
 from scipy.spatial.distance import pdist
 
-from scenegraph.config import TrackParams
+from urbansg.core.scenegraph_config import TrackParams
 from scenegraph.roads import RoadGraph
 
 PARKED = "parked"

@@ -7,7 +7,7 @@ import typer
 
 
 def _config(path: Optional[str]):
-    from slam.config import SlamConfig
+    from urbansg.core.slam_config import SlamConfig
 
     if not path:
         return SlamConfig()
@@ -33,7 +33,7 @@ def register(app: typer.Typer) -> None:
         import threading
 
         from slam.worker import run_worker
-        from urbansg.config import load_settings
+        from urbansg.core.config import load_settings
         from urbansg.lifeline import exit_with_parent
 
         logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
@@ -50,7 +50,7 @@ def register(app: typer.Typer) -> None:
         """Write each agent's optimised trajectory (TUM) and the pose graph (g2o, integer keys)."""
         from graph_store import open_store
         from slam.export import export_trajectories
-        from urbansg.config import load_settings
+        from urbansg.core.config import load_settings
 
         with open_store(load_settings(db=db).db, read_only=True) as store:
             paths = export_trajectories(store, out, _config(config))
@@ -65,7 +65,7 @@ def register(app: typer.Typer) -> None:
         """Write the map layer's semantic point cloud (world frame, coloured by class, class id per point) as PLY."""
         from graph_store import open_store
         from scenegraph.map_export import export_semantic_map
-        from urbansg.config import load_settings
+        from urbansg.core.config import load_settings
 
         with open_store(load_settings(db=db).db, read_only=True) as store:
             result = export_semantic_map(store, out, as_of, voxel or None)

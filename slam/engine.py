@@ -12,14 +12,14 @@ from typing import Callable
 
 import numpy as np
 
-from lidar.registration import PreparedScan
+from urbansg.lidar.registration import PreparedScan
 from slam import scancontext as sc
 from slam.candidates import ScanContextIndex, proximity_candidates
-from slam.config import SlamConfig
+from urbansg.core.slam_config import SlamConfig
 from slam.maps import MapRegistry
 from slam.posegraph import PoseGraph
 from slam.verification import prepare_for_matching, verify_loop
-from urbansg.geometry import matrix_from_tq, pose_error, pose_from_xy_yaw
+from urbansg.core.geometry import matrix_from_tq, pose_error, pose_from_xy_yaw
 
 
 @dataclass(frozen=True)

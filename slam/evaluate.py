@@ -15,11 +15,11 @@ import time
 
 import numpy as np
 
-from slam.config import SlamConfig
+from urbansg.core.slam_config import SlamConfig
 from slam.engine import SlamEngine
 from slam.metrics import ate_rmse, kitti_relative_error
 from slam.simdata import SimKeyframes, simulate_keyframes
-from urbansg.geometry import inverse, pose_error
+from urbansg.core.geometry import inverse, pose_error
 
 
 def _labels(r):

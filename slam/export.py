@@ -12,10 +12,10 @@ from pathlib import Path
 import numpy as np
 import sqlalchemy as sa
 
-from datasets.tum import write_tum
+from urbansg.sources.tum import write_tum
 from graph_store import slam_tables
-from slam.config import SlamConfig
-from urbansg.geometry import tq_from_matrix
+from urbansg.core.slam_config import SlamConfig
+from urbansg.core.geometry import tq_from_matrix
 
 
 def _tq_text(T: np.ndarray) -> str:

@@ -5,7 +5,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from urbansg.geometry import inverse, pose_error, transform_points, umeyama_rigid
+from urbansg.core.geometry import inverse, pose_error, transform_points, umeyama_rigid
 
 
 def ate_rmse(est_xyz: np.ndarray, gt_xyz: np.ndarray, align: bool = True) -> float:

@@ -13,7 +13,7 @@ import logging
 
 import numpy as np
 
-from slam.config import SlamConfig
+from urbansg.core.slam_config import SlamConfig
 
 
 @dataclass(frozen=True)

@@ -13,8 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from graph_store.records import KeyframeRecord
-from urbansg.geometry import pose_from_xy_yaw
+from urbansg.core.records import KeyframeRecord
+from urbansg.core.geometry import pose_from_xy_yaw
 
 # The REFERENCE shifts of agents 2 and 3, plus a yaw each; agent 0 is rotated too.
 DEFAULT_OFFSETS = ((0.0, 0.0, 0.7), (500.0, 200.0, -2.1), (1000.0, 400.0, 2.8))
@@ -81,12 +81,12 @@ def simulate_keyframes(spec: str = "sim:procedural?seed=3", agents: int = 3, spa
     drives path i in the driving-side lane, starting ``stagger`` seconds after agent i - 1), e.g. one street
     in opposite directions. ``frames``: the simulation's length in LiDAR frames (10 Hz), which sets how long
     routes=showcase plans its routes (the keyframes themselves follow ``max_keyframes``)."""
-    from datasets.spec import build_simulation
-    from sim.lidar import Lidar, LidarModel
+    from urbansg.sources.spec import build_simulation
+    from urbansg.sources.sim.lidar import Lidar, LidarModel
 
     sim = build_simulation(spec, agents=agents, frames=frames, cameras=0)
     if route_nodes is not None:
-        from sim.routes import GraphRoute
+        from urbansg.sources.sim.routes import GraphRoute
 
         if len(route_nodes) != agents:
             raise ValueError(f"route_nodes: {len(route_nodes)} paths for {agents} agents")

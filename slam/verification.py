@@ -13,9 +13,9 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from lidar.degeneracy import hessian_eigen
-from lidar.registration import PreparedScan, RegistrationConfig, prepare_scan, register
-from slam.config import SlamConfig
+from urbansg.lidar.degeneracy import hessian_eigen
+from urbansg.lidar.registration import PreparedScan, RegistrationConfig, prepare_scan, register
+from urbansg.core.slam_config import SlamConfig
 
 # SemanticKITTI classes treated as dynamic: car, person, bicyclist, and every moving-* class.
 DYNAMIC_CLASSES = (10, 30, 31)

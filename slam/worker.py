@@ -16,9 +16,9 @@ from collections import defaultdict
 import numpy as np
 
 from graph_store import slam_tables
-from graph_store.records import AgentTransformRecord, KeyframePoseRecord, KeyframeRecord
+from urbansg.core.records import AgentTransformRecord, KeyframePoseRecord, KeyframeRecord
 from graph_store.worker_lock import worker_lock
-from slam.config import SlamConfig
+from urbansg.core.slam_config import SlamConfig
 from slam.engine import LoopEdge, SlamEngine
 
 log = logging.getLogger("urbansg.slam")

@@ -7,8 +7,8 @@ import os
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from urbansg.config import IngestSettings, Settings
-from graph_store.records import Box3, DynamicObservationRecord, KeyframeRecord, ObservationBatchRecord, StaticObservationRecord
+from urbansg.core.config import IngestSettings, Settings
+from urbansg.core.records import Box3, DynamicObservationRecord, KeyframeRecord, ObservationBatchRecord, StaticObservationRecord
 
 
 def random_pose(rng: np.random.Generator, scale: float = 50.0) -> np.ndarray:

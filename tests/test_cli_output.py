@@ -20,10 +20,10 @@ from hypothesis import given, settings, strategies as st
 from typer.testing import CliRunner
 
 from graph_store import open_store
-from graph_store.records import AgentTransformRecord, KeyframePoseRecord
+from urbansg.core.records import AgentTransformRecord, KeyframePoseRecord
 from helpers import keyframe_record
 from urbansg.cli import app
-from urbansg.results import Geometry, QueryResult, format_result
+from urbansg.core.results import Geometry, QueryResult, format_result
 
 REPO = Path(__file__).resolve().parents[1]
 finite = st.floats(allow_nan=False, allow_infinity=False)

@@ -8,9 +8,9 @@ import sys
 import pytest
 
 from ingest.auth import TokenRegistry, bearer_token, require_safe_binding
-from ingest.server import authenticator_for
-from urbansg.config import Settings, load_settings
-from urbansg.errors import UrbansgError
+from urbansg.server import authenticator_for
+from urbansg.core.config import Settings, load_settings
+from urbansg.core.errors import UrbansgError
 
 
 def test_env_prefix_and_nested_sections(monkeypatch):

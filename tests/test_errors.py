@@ -1,4 +1,4 @@
-"""urbansg.errors is the one place that gives each error its gRPC status and field; the servicers answer by type,
+"""urbansg.core.errors is the one place that gives each error its gRPC status and field; the servicers answer by type,
 never by reading the message (before, the query servicer searched the text for a field name)."""
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import grpc
 import pytest
 
 from ingest.servicers import answer_for
-from urbansg import errors
+from urbansg.core import errors
 
 
 def _subclasses(cls):

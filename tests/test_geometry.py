@@ -1,4 +1,4 @@
-"""urbansg.geometry against independent oracles (scipy.spatial.transform.Rotation, np.linalg.inv, least squares)."""
+"""urbansg.core.geometry against independent oracles (scipy.spatial.transform.Rotation, np.linalg.inv, least squares)."""
 from __future__ import annotations
 
 import math
@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from urbansg.geometry import (inverse, matrix_from_tq, orthonormalized, pose_error, pose_from_xy_yaw, rotation_angle,
+from urbansg.core.geometry import (inverse, matrix_from_tq, orthonormalized, pose_error, pose_from_xy_yaw, rotation_angle,
                               rotation_error, transform_points, translation_norm, umeyama_ground_plane, umeyama_rigid,
                               yaw_from_quaternion, yaw_quaternion)
 

@@ -12,18 +12,15 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-PROJECT = {"urbansg", "ingest", "slam", "graph_store", "api", "migrations", "sim", "datasets", "agent", "lidar",
-           "scenegraph", "viz", "evaluation"}
-GROUND_FLOOR = ["urbansg/errors.py", "urbansg/vocabulary.py", "urbansg/config.py", "urbansg/geometry.py",
-                "urbansg/results.py", "graph_store/records.py"]
-GROUND_FLOOR_MODULES = {m[:-3].replace("/", ".") for m in GROUND_FLOOR}
-ALGORITHMS = ["lidar.registration", "lidar.degeneracy", "scenegraph.fusion", "scenegraph.roads", "scenegraph.tracks",
+PROJECT = {"urbansg", "ingest", "slam", "graph_store", "api", "migrations", "agent", "scenegraph"}
+GROUND_FLOOR = sorted(p.relative_to(REPO).as_posix() for p in (REPO / "urbansg" / "core").glob("*.py"))
+ALGORITHMS = ["urbansg.lidar.registration", "urbansg.lidar.degeneracy", "scenegraph.fusion", "scenegraph.roads", "scenegraph.tracks",
               "scenegraph.identity", "scenegraph.maplayer", "scenegraph.evaluate", "slam.scancontext",
               "slam.verification", "slam.posegraph", "slam.engine", "agent.odometry", "agent.projection",
-              "agent.tracking", "agent.pipeline", "sim.run"]
+              "agent.tracking", "agent.pipeline", "urbansg.sources.sim.run"]
 HEAVY = ("grpc", "sqlalchemy", "duckdb", "psycopg", "alembic", "graph_store.store", "ingest", "api")
-SQL_OUTSIDE_THE_STORE = {"evaluation/grid.py", "evaluation/report.py", "ingest/writer.py", "slam/export.py",
-                         "urbansg/demo.py", "viz/render.py", "viz/viewer.py"}
+SQL_OUTSIDE_THE_STORE = {"urbansg/evaluation/grid.py", "urbansg/evaluation/report.py", "ingest/writer.py",
+                         "slam/export.py", "urbansg/demo.py", "urbansg/viz/render.py", "urbansg/viz/viewer.py"}
 
 
 def _imports(path: Path) -> set[str]:
@@ -38,7 +35,7 @@ def _imports(path: Path) -> set[str]:
 
 @pytest.mark.parametrize("module", GROUND_FLOOR)
 def test_the_ground_floor_imports_nothing_of_the_project_above_it(module):
-    above = {m for m in _imports(REPO / module) if m.split(".")[0] in PROJECT and m not in GROUND_FLOOR_MODULES}
+    above = {m for m in _imports(REPO / module) if m.split(".")[0] in PROJECT and not m.startswith("urbansg.core")}
     assert not above
 
 

@@ -59,7 +59,7 @@ def _main(ctx: typer.Context,
 @app.command("config")
 def config_cmd() -> None:
     """Print the effective configuration (environment URBANSG_* applied)."""
-    from urbansg.config import dump_settings, load_settings
+    from urbansg.core.config import dump_settings, load_settings
 
     typer.echo(dump_settings(load_settings()))
 
@@ -68,7 +68,7 @@ def config_cmd() -> None:
 def db_upgrade(db: Optional[str] = typer.Option(None, help="store URL (default: URBANSG_DB)")) -> None:
     """Create or upgrade the schema to the migration head."""
     from graph_store.migrate import upgrade_to_head
-    from urbansg.config import load_settings
+    from urbansg.core.config import load_settings
 
     url = load_settings(db=db).db
     rev = upgrade_to_head(url)
@@ -79,7 +79,7 @@ def db_upgrade(db: Optional[str] = typer.Option(None, help="store URL (default: 
 def db_current(db: Optional[str] = typer.Option(None, help="store URL (default: URBANSG_DB)")) -> None:
     """Show the schema revision of a database and the head this code expects."""
     from graph_store.migrate import current_revision, head_revision
-    from urbansg.config import load_settings
+    from urbansg.core.config import load_settings
 
     url = load_settings(db=db).db
     typer.echo(f"current: {current_revision(url)}  head: {head_revision()}")
@@ -92,7 +92,7 @@ def db_compact(db: Optional[str] = typer.Option(None, help="store URL (default: 
     """Re-cluster the current scene graph (graph_current_nodes) in Hilbert order: DuckDB's spatial queries skip
     storage by it; the server does this by itself when idle. PostgreSQL needs none (GiST index)."""
     from graph_store import open_store
-    from urbansg.config import load_settings
+    from urbansg.core.config import load_settings
 
     url = load_settings(db=db).db
     with open_store(url) as store:
@@ -121,8 +121,8 @@ def serve_cmd(
     tls_key: Optional[str] = typer.Option(None, help="PEM private key"),
 ) -> None:
     """Run the gRPC ingest server until SIGTERM/SIGINT (in-flight calls are drained)."""
-    from ingest.server import run_server
-    from urbansg.config import load_settings
+    from urbansg.server import run_server
+    from urbansg.core.config import load_settings
 
     settings = load_settings(db=db, listen=listen, tokens_file=tokens_file, insecure=insecure or None,
                              tls_cert=tls_cert, tls_key=tls_key, slam=slam, scenegraph=scenegraph)
@@ -140,8 +140,8 @@ def query_cmd(
 ) -> None:
     """Run read-only SQL against the store (read-only transaction, statement timeout)."""
     from graph_store.readonly import run_readonly_query
-    from urbansg.config import load_settings
-    from urbansg.results import write_result
+    from urbansg.core.config import load_settings
+    from urbansg.core.results import write_result
 
     output_checked(fmt, out)
     settings = load_settings(db=db)
@@ -174,7 +174,7 @@ def _register_optional_commands() -> None:
     import importlib
     import importlib.util
 
-    for module in ("sim.cli", "agent.cli", "slam.cli", "scenegraph.cli", "api.cli", "viz.cli", "evaluation.cli"):
+    for module in ("urbansg.sources.sim.cli", "agent.cli", "slam.cli", "scenegraph.cli", "api.cli", "urbansg.viz.cli", "urbansg.evaluation.cli"):
         if importlib.util.find_spec(module.split(".")[0]) and importlib.util.find_spec(module):
             importlib.import_module(module).register(app)
 

@@ -11,7 +11,7 @@ from enum import Enum
 
 import typer
 
-from urbansg.errors import UrbansgError
+from urbansg.core.errors import UrbansgError
 
 
 class ResultFormat(str, Enum):

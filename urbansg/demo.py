@@ -4,7 +4,7 @@
 simulated city streaming over real gRPC on loopback (later agents start later; none is told where the
 others are), a live display, then - once the SLAM worker has placed every keyframe and the builder has
 caught up - the server is stopped and the run is scored against the simulator's ground truth
-(``evaluation.report``). The output folder holds the store, report.json, trajectories, map.png, viewer.html.
+(``urbansg.evaluation.report``). The output folder holds the store, report.json, trajectories, map.png, viewer.html.
 """
 from __future__ import annotations
 
@@ -24,7 +24,7 @@ from urllib.parse import quote
 
 import numpy as np
 
-from urbansg.errors import RunFailedError, ValidationError
+from urbansg.core.errors import RunFailedError, ValidationError
 from urbansg.procs import free_port, wait_healthy
 
 
@@ -71,9 +71,9 @@ def run_demo(config: DemoConfig = DemoConfig()) -> dict:
     """Run everything; returns the report dict (also written to OUT/report.json)."""
     from rich.console import Console
 
-    from datasets.spec import build_simulation
+    from urbansg.sources.spec import build_simulation
     from graph_store.migrate import upgrade_to_head
-    from sim.groundtruth import export_ground_truth
+    from urbansg.sources.sim.groundtruth import export_ground_truth
 
     console = Console(stderr=False)
     signal.signal(signal.SIGTERM, _interrupt)  # SIGTERM unwinds like Ctrl-C: the server and agents are stopped
@@ -302,9 +302,9 @@ def _evaluate(db_url: str, sim, agent_ids, time_offset: float, out: Path, config
               stream_s: float, spec: str) -> dict:
     import sqlalchemy as sa
 
-    from datasets.tum import write_tum
-    from evaluation.groundtruth import build_ground_truth
-    from evaluation.report import align_per_map, compute_report, read_inputs
+    from urbansg.sources.tum import write_tum
+    from urbansg.evaluation.groundtruth import build_ground_truth
+    from urbansg.evaluation.report import align_per_map, compute_report, read_inputs
     from graph_store import open_store
     from slam.export import export_trajectories
 
@@ -350,8 +350,8 @@ def _evaluate(db_url: str, sim, agent_ids, time_offset: float, out: Path, config
 def _judge_events(store, gt, sim) -> dict:
     """Merges and splits judged against ground truth: {'merge': [right, total], 'split': [right, total]}; each
     static observation's GT object is found from its points (evaluation.report.instances_from_points)."""
-    from evaluation.groundtruth import furniture
-    from evaluation.report import instances_from_points, judge_events
+    from urbansg.evaluation.groundtruth import furniture
+    from urbansg.evaluation.report import instances_from_points, judge_events
     from graph_store import scene_inputs
 
     with store.read() as conn:
@@ -417,7 +417,7 @@ def _scenario(sim, config: DemoConfig) -> dict:
 def _pictures(db_url: str, out: Path) -> dict:
     """map.png and viewer.html from viz/ (another part of the project); reported, not fatal, when missing."""
     status = {}
-    for name, module, func in (("map.png", "viz.render", "render_map"), ("viewer.html", "viz.viewer", "write_viewer")):
+    for name, module, func in (("map.png", "urbansg.viz.render", "render_map"), ("viewer.html", "urbansg.viz.viewer", "write_viewer")):
         try:
             import importlib
 

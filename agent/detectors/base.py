@@ -1,15 +1,15 @@
 """The detector interface: a camera image (and its frame) plus text prompts -> labelled boxes/masks.
 
 Implementations: ``onnx_owlvit.OnnxOpenVocabDetector`` (a user-supplied OWL-ViT / Grounding-DINO
-style ONNX file), ``sim.SimulatedDetector`` (the simulator's detections), ``semantic_kitti.LabelDetector``
+style ONNX file), ``urbansg.sources.sim.SimulatedDetector`` (the simulator's detections), ``semantic_kitti.LabelDetector``
 (instance masks from SemanticKITTI point labels projected into the image).
 """
 from __future__ import annotations
 
 from typing import Protocol, Sequence, runtime_checkable
 
-from datasets.base import CameraFrame, Detection2D, Frame
-from urbansg.errors import UrbansgError
+from urbansg.sources.base import CameraFrame, Detection2D, Frame
+from urbansg.core.errors import UrbansgError
 
 
 class DetectorError(UrbansgError):

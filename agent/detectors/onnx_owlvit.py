@@ -25,7 +25,7 @@ import numpy as np
 
 from agent.detectors.base import DetectorError
 from agent.vocabulary import normalise
-from datasets.base import CameraFrame, Detection2D, Frame
+from urbansg.sources.base import CameraFrame, Detection2D, Frame
 
 log = logging.getLogger(__name__)
 CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)

@@ -19,9 +19,9 @@ from scipy.spatial import cKDTree
 
 from agent.detectors.base import DetectorError
 from agent.vocabulary import kind_of
-from datasets import classes
+from urbansg.core import classes
 from agent.projection import camera_coordinates
-from datasets.base import CameraFrame, Detection2D, Frame
+from urbansg.sources.base import CameraFrame, Detection2D, Frame
 
 # SemanticKITTI class -> detector label
 THING_LABELS = {classes.CAR: "car", classes.MOVING_CAR: "car", classes.PERSON: "person",

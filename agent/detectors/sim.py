@@ -5,7 +5,7 @@ from typing import Sequence
 
 from agent.detectors.base import DetectorError
 from agent.vocabulary import kind_of
-from datasets.base import CameraFrame, Detection2D, Frame
+from urbansg.sources.base import CameraFrame, Detection2D, Frame
 
 
 class SimulatedDetector:

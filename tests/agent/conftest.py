@@ -22,7 +22,7 @@ class FrameList:
 @pytest.fixture(scope="session")
 def sim_drive() -> FrameList:
     """30 frames (23 m) of one simulated agent with four 240x135 cameras and simulated detections."""
-    from datasets.spec import open_dataset
+    from urbansg.sources.spec import open_dataset
 
     source = open_dataset(SIM_SPEC)
     return FrameList(list(source), sim=source.sim)
@@ -34,7 +34,7 @@ def agent_server(tmp_path):
     from graph_store import open_store
     from graph_store.migrate import upgrade_to_head
     from helpers import make_settings
-    from ingest.server import IngestServer
+    from urbansg.server import IngestServer
 
     started = []
 

@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 from scipy.cluster.hierarchy import fcluster, linkage
 
-from agent.config import PerceptionConfig
+from urbansg.core.agent_config import PerceptionConfig
 from agent.detectors.semantic_kitti import LabelDetector
 from agent.preprocess import preprocess
 from agent.projection import observe, project_cloud
-from datasets.kitti import KittiSequence
+from urbansg.sources.kitti import KittiSequence
 
 
 def read_matrix(path, key):

@@ -8,10 +8,10 @@ from evo.core import metrics
 from evo.core.trajectory import PosePath3D
 from scipy.spatial.transform import Rotation
 
-from agent.config import OdometryConfig
+from urbansg.core.agent_config import OdometryConfig
 from agent.odometry import LidarOdometry
 from agent.preprocess import preprocess
-from datasets.spec import build_simulation
+from urbansg.sources.spec import build_simulation
 
 
 def kitti_ground_truth_in_lidar(folder) -> list[np.ndarray]:

@@ -5,12 +5,12 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from agent.config import AgentConfig, KeyframeConfig, PerceptionConfig
+from urbansg.core.agent_config import AgentConfig, KeyframeConfig, PerceptionConfig
 from agent.detectors.sim import SimulatedDetector
 from agent.evaluation import identity_switches, nearest_actor, static_precision_recall, to_world
 from agent.runner import run
 from agent.sink import MemorySink
-from datasets import classes
+from urbansg.core import classes
 
 
 @pytest.fixture(scope="module")

@@ -6,7 +6,7 @@ from collections import defaultdict
 import numpy as np
 from hypothesis import given, settings, strategies as st
 
-from agent.config import PreprocessConfig
+from urbansg.core.agent_config import PreprocessConfig
 from agent.preprocess import crop_range, preprocess, statistical_inliers, voxel_means
 
 

@@ -5,9 +5,9 @@ import numpy as np
 from hypothesis import given, settings, strategies as st
 from scipy.spatial.transform import Rotation
 
-from agent.config import ProjectionConfig
+from urbansg.core.agent_config import ProjectionConfig
 from agent.projection import observe, oriented_box, project_cloud
-from datasets.base import CameraFrame, CameraIntrinsics, Detection2D
+from urbansg.sources.base import CameraFrame, CameraIntrinsics, Detection2D
 
 INTRINSICS = CameraIntrinsics(fx=400.0, fy=400.0, cx=320.0, cy=180.0, width=640, height=360)
 

@@ -7,13 +7,13 @@ import time
 import numpy as np
 from typer.testing import CliRunner
 
-from agent.config import AgentConfig, KeyframeConfig
+from urbansg.core.agent_config import AgentConfig, KeyframeConfig
 from agent.detectors.sim import SimulatedDetector
 from agent.runner import run
 from agent.sink import MemorySink
 from agent.streaming import GrpcSink, choose_time_offset
 from ingest.transforms_client import TransformsFollower
-from graph_store.records import AgentTransformRecord
+from urbansg.core.records import AgentTransformRecord
 from helpers import TOKENS
 from ingest.client import AgentClient
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from agent.runner import frames_from, run
-from datasets.simsource import SimAgentSource
+from urbansg.sources.simsource import SimAgentSource
 
 
 def same_frame(a, b) -> None:

@@ -3,9 +3,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from agent.config import TrackingConfig
+from urbansg.core.agent_config import TrackingConfig
 from agent.tracking import ByteTracker, iou_matrix
-from datasets.base import Detection2D
+from urbansg.sources.base import Detection2D
 
 
 def test_iou_matrix_matches_hand_computed_values():

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from graph_store.records import Box3
+from urbansg.core.records import Box3
 
 LABELS = ("traffic light", "tree", "car", "pole", "traffic sign", "building", "bicycle", "pedestrian")
 

@@ -8,7 +8,7 @@ import pytest
 from api.queries import NodeQuery, find_nodes
 from api.text_embedding import shared_embedder, similarity
 from api_city import segment_distance
-from urbansg.errors import NotFoundError, ValidationError
+from urbansg.core.errors import NotFoundError, ValidationError
 
 
 @pytest.fixture

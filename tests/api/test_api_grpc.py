@@ -15,7 +15,7 @@ from api_city import build_city
 from graph_store import open_store
 from graph_store.migrate import upgrade_to_head
 from helpers import READER_TOKEN, TOKENS, make_settings
-from ingest.server import IngestServer
+from urbansg.server import IngestServer
 
 
 @pytest.fixture(scope="module")

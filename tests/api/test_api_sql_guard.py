@@ -4,7 +4,7 @@ from __future__ import annotations
 import pytest
 
 from api.queries import run_sql
-from urbansg.errors import StoreError, ValidationError
+from urbansg.core.errors import StoreError, ValidationError
 
 
 @pytest.fixture

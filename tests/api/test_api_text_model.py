@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from api.text_embedding import model_dir, shared_embedder, similarity
-from urbansg.errors import ModelUnavailableError
+from urbansg.core.errors import ModelUnavailableError
 
 
 @pytest.fixture(scope="module")

@@ -12,7 +12,7 @@ import pytest
 import sqlalchemy as sa
 
 from api.queries import run_sql
-from urbansg.errors import QueryFailedError, QueryTimeoutError, SqlRefusedError, StoreError
+from urbansg.core.errors import QueryFailedError, QueryTimeoutError, SqlRefusedError, StoreError
 
 
 @pytest.fixture(scope="module")

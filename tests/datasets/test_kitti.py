@@ -4,8 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from datasets.base import project_points
-from datasets.spec import open_dataset
+from urbansg.sources.base import project_points
+from urbansg.sources.spec import open_dataset
 
 
 def parse_matrix(path, key):
@@ -47,7 +47,7 @@ def test_points_labels_and_camera_projection(shared_data, seq):
 
 
 def test_missing_folder_is_a_clear_error(tmp_path):
-    from datasets.base import DatasetError
+    from urbansg.sources.base import DatasetError
 
     with pytest.raises(DatasetError, match="velodyne"):
         open_dataset(f"kitti:{tmp_path}")

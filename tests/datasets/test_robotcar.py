@@ -4,8 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from datasets.robotcar import HDL32E_ELEVATIONS, RobotcarSequence
-from datasets.spec import open_dataset
+from urbansg.sources.robotcar import HDL32E_ELEVATIONS, RobotcarSequence
+from urbansg.sources.spec import open_dataset
 
 
 def write_session(root, n=4, raw_png=False):

@@ -6,9 +6,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from datasets.base import DatasetError, FrameSource
-from datasets.spec import open_agents, open_dataset, parse_spec
-from datasets.tum import read_tum, write_tum
+from urbansg.sources.base import DatasetError, FrameSource
+from urbansg.sources.spec import open_agents, open_dataset, parse_spec
+from urbansg.sources.tum import read_tum, write_tum
 
 
 def test_spec_strings():

@@ -14,7 +14,7 @@ SPEC = "sim:procedural?blocks=3&seed=3&agents=1&frames=30&speed=8&width=96&heigh
 
 
 def test_a_recording_is_scored_on_its_own_spec(tmp_path):
-    from evaluation.record import record, save
+    from urbansg.evaluation.record import record, save
     from urbansg.cli import app
 
     save(record(SPEC, 1, 30), tmp_path / "rec.pkl")

@@ -1,13 +1,13 @@
-"""sim.routes.meeting_routes (the Oxford demo's and grid's routes): later agents start later and elsewhere, and
+"""urbansg.sources.sim.routes.meeting_routes (the Oxford demo's and grid's routes): later agents start later and elsewhere, and
 meet agent 0's route only after a while, at a place agent 0 has already passed (checked on the sampled paths)."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from sim.procedural import procedural_layout
-from sim.routes import meeting_routes
-from sim.world import build_world
+from urbansg.sources.sim.procedural import procedural_layout
+from urbansg.sources.sim.routes import meeting_routes
+from urbansg.sources.sim.world import build_world
 
 
 @pytest.mark.parametrize("seed, blocks, length", [(3, 4, 200.0), (14, 4, 200.0), (14, 7, 980.0)])

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 from scipy.optimize import minimize
 
-from evaluation.groundtruth import GroundTruth, GtActor, GtObject, turned_junctions
-from evaluation.report import (LoopEdge, ReportInputs, StaticNode, TrackNode, compute_report, judge_events,
+from urbansg.evaluation.groundtruth import GroundTruth, GtActor, GtObject, turned_junctions
+from urbansg.evaluation.report import (LoopEdge, ReportInputs, StaticNode, TrackNode, compute_report, judge_events,
                                majority_instance, move_box, merge_is_right, read_inputs, split_is_right)
-from graph_store.records import Box3
+from urbansg.core.records import Box3
 from scenegraph.boxes import GroundBox
 
 
@@ -306,7 +306,7 @@ def test_read_inputs_places_each_track_observation_through_its_keyframe_pose(sto
     observation (keyframe frame), the observation's own stamp, the node's agent and state."""
     import hashlib
 
-    from graph_store.records import AgentTransformRecord, DynamicObservationRecord, KeyframePoseRecord, \
+    from urbansg.core.records import AgentTransformRecord, DynamicObservationRecord, KeyframePoseRecord, \
         KeyframeRecord, ObservationBatchRecord
     from scenegraph.builder import SceneGraphBuilder
 
@@ -336,8 +336,8 @@ def test_read_inputs_places_each_track_observation_through_its_keyframe_pose(sto
 def test_ground_truth_road_users_are_where_the_simulator_renders_them():
     """GtActor positions against the ray caster's own vectorised actor table (sim.raycast.ActorTable, another
     implementation of the same motion) and the parked cars' boxes."""
-    from datasets.spec import build_simulation
-    from evaluation.groundtruth import road_users
+    from urbansg.sources.spec import build_simulation
+    from urbansg.evaluation.groundtruth import road_users
 
     sim = build_simulation("sim:procedural?blocks=2&seed=14&agents=1&frames=20", cameras=0)
     users = road_users(sim.world)
@@ -372,8 +372,8 @@ def test_dynamic_track_scores_are_the_same_across_chunks():
 
 def test_instances_from_points_by_hand():
     """Points through the keyframe's GT pose; the object whose (grown) box holds most of them, if at least half."""
-    from evaluation.groundtruth import GtObject
-    from evaluation.report import instances_from_points
+    from urbansg.evaluation.groundtruth import GtObject
+    from urbansg.evaluation.report import instances_from_points
 
     yaw = np.radians(30.0)
     pole = GtObject(7, "pole", GroundBox((10.0, 0.0, 2.0), (0.3, 0.3, 4.0), 0.0))

@@ -17,7 +17,7 @@ import pytest
 from api.queries import NodeQuery, find_nodes
 from graph_store import current_nodes, open_store
 from graph_store.migrate import downgrade_engine, upgrade_engine
-from graph_store.records import Box3
+from urbansg.core.records import Box3
 
 LABELS = ("tree", "traffic sign", "traffic light", "car", "pole")
 LAYERS = ("static", "dynamic", "road")

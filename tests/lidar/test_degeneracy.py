@@ -7,8 +7,8 @@ from hypothesis import given, settings, strategies as st
 from scipy.stats import special_ortho_group
 from scipy.spatial.transform import Rotation
 
-from lidar.degeneracy import hessian_eigen, remap_degenerate
-from lidar.registration import RegistrationConfig, prepare_scan, register
+from urbansg.lidar.degeneracy import hessian_eigen, remap_degenerate
+from urbansg.lidar.registration import RegistrationConfig, prepare_scan, register
 
 
 def corridor(rng: np.random.Generator, n: int = 20_000, recesses: bool = False) -> np.ndarray:

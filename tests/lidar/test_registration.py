@@ -7,7 +7,7 @@ from hypothesis import given, settings, strategies as st
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from lidar.registration import fitness_score, prepare_scan, register
+from urbansg.lidar.registration import fitness_score, prepare_scan, register
 
 
 def street(rng: np.random.Generator, n: int = 20_000) -> np.ndarray:

@@ -8,7 +8,7 @@ import numpy as np
 import small_gicp
 from scipy.spatial.transform import Rotation
 
-from lidar.registration import RegistrationConfig, prepare_downsampled, prepare_scan, register
+from urbansg.lidar.registration import RegistrationConfig, prepare_downsampled, prepare_scan, register
 from test_registration import street, transform
 
 

@@ -7,7 +7,7 @@ from itertools import count
 
 import numpy as np
 
-from graph_store.records import (
+from urbansg.core.records import (
     AgentTransformRecord, Box3, DynamicObservationRecord, KeyframePoseRecord, KeyframeRecord,
     ObservationBatchRecord, StaticObservationRecord,
 )

@@ -7,7 +7,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from graph_store.records import Box3
+from urbansg.core.records import Box3
 from scenegraph.boxes import GroundBox, box_in_world, fuse_boxes, iou, overlap_ratio, overlap_volume
 
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from scenegraph.builder import SceneGraphBuilder
-from scenegraph.config import BuilderParams, SceneGraphConfig
+from urbansg.core.scenegraph_config import BuilderParams, SceneGraphConfig
 from sg_store_data import batch, ingest, keyframes, pose, publish, static
 
 LIGHT = (10.0, 2.0, 3.0)  # where both agents see the light, in their keyframe frames

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from evaluation.report import judge_events, read_inputs
+from urbansg.evaluation.report import judge_events, read_inputs
 from scenegraph.builder import SceneGraphBuilder
 from sg_store_data import batch, ingest, keyframes, pose, publish, static
 

@@ -6,7 +6,7 @@ import math
 import pytest
 
 from scenegraph.boxes import GroundBox
-from scenegraph.config import EvalParams
+from urbansg.core.scenegraph_config import EvalParams
 from scenegraph.evaluate import LabelledBox, f1_score, intersection_scores, static_object_scores
 
 

@@ -9,11 +9,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from graph_store.records import Box3
+from urbansg.core.records import Box3
 from scenegraph.boxes import GroundBox, overlap_ratio
-from scenegraph.config import FusionParams
+from urbansg.core.scenegraph_config import FusionParams
 from scenegraph.fusion import FusionState, StaticObservation
-from urbansg.errors import ValidationError
+from urbansg.core.errors import ValidationError
 
 
 def pose(x=0.0, y=0.0, yaw=0.0) -> np.ndarray:

@@ -35,7 +35,7 @@ def test_every_table_word_maps_to_its_class_in_any_case():
 
 def test_every_simulator_synonym_is_canonicalised():
     """The simulator's detector draws labels from these synonyms; each kind must land on one class."""
-    from sim.detector import VOCABULARY
+    from urbansg.sources.sim.detector import VOCABULARY
 
     expected = {"car": "car", "parked_car": "car", "pedestrian": "pedestrian", "cyclist": "cyclist", "tree": "tree",
                 "pole": "pole", "traffic_sign": "traffic sign", "traffic_light": "traffic light", "building": None}
@@ -52,7 +52,7 @@ def test_the_agent_and_the_server_read_one_vocabulary():
     server; now neither side makes a cyclist of a bicycle alone); words that only label points (buildings) make no
     object on either side."""
     from agent.vocabulary import SEMANTIC_CLASS, Role, kind_of, role_of
-    from urbansg.vocabulary import CLASSES as ALL
+    from urbansg.core.vocabulary import CLASSES as ALL
 
     assert set(SEMANTIC_CLASS) == set(ALL)  # every class has its points' SemanticKITTI class
     for cls, (layer, words) in ALL.items():

@@ -11,8 +11,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from datasets.classes import CAR, CLASS_NAMES, POLE, ROAD, pack_labels
-from graph_store.records import AgentTransformRecord, KeyframePoseRecord, KeyframeRecord
+from urbansg.core.classes import CAR, CLASS_NAMES, POLE, ROAD, pack_labels
+from urbansg.core.records import AgentTransformRecord, KeyframePoseRecord, KeyframeRecord
 from graph_store.slam_tables import LoopEdgeRow, commit_slam_batch
 from scenegraph.builder import SceneGraphBuilder
 from scenegraph.maplayer import KeyframeInfo, keyframe_fields, neighbours, pose_of_node, semantic_cloud, semantic_histogram

@@ -13,7 +13,7 @@ from scipy.interpolate import interp1d
 from scipy.ndimage import label
 from scipy.signal import savgol_filter
 
-from scenegraph.config import RoadParams
+from urbansg.core.scenegraph_config import RoadParams
 from scenegraph.dbscan import dbscan
 from scenegraph.evaluate import intersection_scores
 from scenegraph.roads import build_road_graph, match_intersections
@@ -236,9 +236,9 @@ def test_kitti_intersections_agree_with_an_independent_turn_detector_and_are_sta
 # --- simulated routes against the simulator's junctions ---------------------------------------------------
 @pytest.fixture(scope="module")
 def simulated_routes():
-    from sim.procedural import procedural_layout
-    from sim.routes import overlapping_routes
-    from sim.world import cluster_junctions
+    from urbansg.sources.sim.procedural import procedural_layout
+    from urbansg.sources.sim.routes import overlapping_routes
+    from urbansg.sources.sim.world import cluster_junctions
 
     out = {}
     for seed in (3, 5):

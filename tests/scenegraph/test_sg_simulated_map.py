@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from graph_store.records import Box3
+from urbansg.core.records import Box3
 from scenegraph.boxes import GroundBox
 from scenegraph.evaluate import LabelledBox, static_object_scores
 from scenegraph.fusion import FusionState, StaticObservation
@@ -20,10 +20,10 @@ RANGE_M = 30.0
 
 @pytest.fixture(scope="module")
 def observed_city():
-    from sim.detector import VOCABULARY
-    from sim.procedural import procedural_layout
-    from sim.routes import overlapping_routes
-    from sim.world import WorldParams, build_world
+    from urbansg.sources.sim.detector import VOCABULARY
+    from urbansg.sources.sim.procedural import procedural_layout
+    from urbansg.sources.sim.routes import overlapping_routes
+    from urbansg.sources.sim.world import WorldParams, build_world
 
     world = build_world(procedural_layout(3, blocks=(4, 4)), seed=3, params=WorldParams(street_tree_probability=0.25))
     routes = overlapping_routes(world.graph, 3, np.random.default_rng([3, 7]), world.layout.drive_side)

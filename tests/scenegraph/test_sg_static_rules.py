@@ -9,9 +9,9 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from graph_store.records import Box3
+from urbansg.core.records import Box3
 from scenegraph.boxes import GroundBox, box_from_world_points, fuse_boxes, iou
-from scenegraph.config import FusionParams
+from urbansg.core.scenegraph_config import FusionParams
 from scenegraph.fusion import FusionState, StaticObservation
 
 

@@ -5,7 +5,7 @@ import pytest
 
 from graph_store import open_store
 from graph_store.migrate import upgrade_to_head
-from ingest.server import IngestServer
+from urbansg.server import IngestServer
 from helpers import make_settings
 
 @pytest.fixture

@@ -23,7 +23,7 @@ from scipy.spatial.transform import Rotation
 
 from graph_store import open_store
 from ingest.client import CODE_BY_NUMBER, AgentClient
-from urbansg.geometry import matrix_from_tq, tq_from_matrix
+from urbansg.core.geometry import matrix_from_tq, tq_from_matrix
 from urbansg.procs import free_port, wait_healthy
 
 

@@ -13,7 +13,7 @@ from ingest.auth import INSECURE_PRINCIPAL
 from ingest.client import keyframe_request
 from ingest.servicers import IngestCore
 from ingest.writer import IngestWriter
-from urbansg.config import IngestSettings
+from urbansg.core.config import IngestSettings
 
 
 def _request(seq: int):

@@ -14,10 +14,10 @@ from graph_store import open_store
 from graph_store.migrate import upgrade_to_head
 from helpers import READER_TOKEN, TOKENS, keyframe_record, make_settings, observation_batch
 from ingest.client import AgentClient, channel_for, keyframe_request, static_observation
-from ingest.server import IngestServer
+from urbansg.server import IngestServer
 from ingest.servicers import IngestCore
 from ingest.writer import IngestWriter
-from urbansg.config import IngestSettings
+from urbansg.core.config import IngestSettings
 from urbansg.v1 import common_pb2, ingest_pb2, ingest_pb2_grpc, transforms_pb2, transforms_pb2_grpc
 
 NOW = time.time()

@@ -221,7 +221,7 @@ def test_writing_as_another_agent_is_denied(server, method, token):
 
 
 def test_transforms_are_streamed_to_subscribers(server):
-    from graph_store.records import AgentTransformRecord, KeyframePoseRecord
+    from urbansg.core.records import AgentTransformRecord, KeyframePoseRecord
 
     srv, address = server
     register(address)
@@ -282,7 +282,7 @@ def test_tls_with_tokens(tmp_path):
 
     from graph_store.migrate import upgrade_to_head
     from helpers import make_settings
-    from ingest.server import IngestServer
+    from urbansg.server import IngestServer
 
     key, cert = tmp_path / "key.pem", tmp_path / "cert.pem"
     subprocess.run(["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", str(key), "-out", str(cert),

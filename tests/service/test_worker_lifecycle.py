@@ -19,9 +19,9 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from graph_store import open_store
 from graph_store.migrate import upgrade_to_head
 from helpers import TOKENS, make_settings
-from ingest.server import IngestServer
-from ingest.workers import WorkerSupervisor
-from urbansg.errors import WorkerLockedError
+from urbansg.server import IngestServer
+from urbansg.workers import WorkerSupervisor
+from urbansg.core.errors import WorkerLockedError
 from urbansg.procs import free_port, wait_healthy
 
 SERVING = health_pb2.HealthCheckResponse.SERVING

@@ -2,10 +2,10 @@ from __future__ import annotations
 
 import pytest
 
-from sim.lidar import LidarModel
-from sim.procedural import procedural_layout
-from sim.run import SimConfig, Simulation
-from sim.world import WorldParams, build_world
+from urbansg.sources.sim.lidar import LidarModel
+from urbansg.sources.sim.procedural import procedural_layout
+from urbansg.sources.sim.run import SimConfig, Simulation
+from urbansg.sources.sim.world import WorldParams, build_world
 
 
 @pytest.fixture(scope="session")

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sim.detector import CONFUSABLE, VOCABULARY, DetectorParams, InstanceView, SimDetector, instance_views
+from urbansg.sources.sim.detector import CONFUSABLE, VOCABULARY, DetectorParams, InstanceView, SimDetector, instance_views
 
 SHAPE = (100, 200)
 

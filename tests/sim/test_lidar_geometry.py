@@ -4,12 +4,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from datasets.base import project_points
-from sim.geometry import MeshBuilder, Polyline
-from sim.lidar import Lidar, LidarModel
-from sim.raycast import WorldCaster
-from sim.traffic import Actor
-from sim.world import World
+from urbansg.sources.base import project_points
+from urbansg.sources.sim.geometry import MeshBuilder, Polyline
+from urbansg.sources.sim.lidar import Lidar, LidarModel
+from urbansg.sources.sim.raycast import WorldCaster
+from urbansg.sources.sim.traffic import Actor
+from urbansg.sources.sim.world import World
 
 EXACT = LidarModel(azimuth_steps=360, range_noise_std=0.0, dropout=0.0)
 
@@ -125,7 +125,7 @@ def test_a_moving_actor_is_seen_where_it_is_at_that_time():
 
 
 def test_actor_table_matches_each_actor_state():
-    from sim.raycast import ActorTable
+    from urbansg.sources.sim.raycast import ActorTable
 
     rng = np.random.default_rng(3)
     actors = []

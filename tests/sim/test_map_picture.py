@@ -16,7 +16,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "viz"))
 def two_agent_store(tmp_path):
     from graph_store import open_store, slam_tables
     from graph_store.migrate import upgrade_to_head
-    from graph_store.records import AgentTransformRecord, KeyframePoseRecord
+    from urbansg.core.records import AgentTransformRecord, KeyframePoseRecord
     from viz_city import ingest, keyframe, yaw_pose
 
     url = f"duckdb:///{tmp_path / 'maps.duckdb'}"
@@ -44,8 +44,8 @@ def _line_colours(ax) -> set:
 
 def test_unjoined_maps_are_drawn_apart_and_joined_ones_in_one_frame(two_agent_store, tmp_path):
     from graph_store import open_store
-    from viz import render
-    from viz.scene_data import SceneData
+    from urbansg.viz import render
+    from urbansg.viz.scene_data import SceneData
 
     url, apart, joined = two_agent_store
     with open_store(url, read_only=True) as store:

@@ -4,8 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sim.camera import MaskRenderer, projected_rects
-from sim.geometry import box_corners
+from urbansg.sources.sim.camera import MaskRenderer, projected_rects
+from urbansg.sources.sim.geometry import box_corners
 
 
 def _poses(sim, picks):
@@ -17,7 +17,7 @@ def _poses(sim, picks):
 @pytest.fixture(scope="module")
 def demo_like_sim():
     """The default demo's city and cameras (256x144), a few frames along the three routes."""
-    from datasets.spec import build_simulation
+    from urbansg.sources.spec import build_simulation
 
     return build_simulation("sim:procedural?blocks=3&seed=14&agents=3&frames=300&width=256&height=144")
 

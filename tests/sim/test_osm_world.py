@@ -19,8 +19,8 @@ def osm_path(shared_data):
 
 @pytest.fixture(scope="module")
 def oxford(osm_path):
-    from sim.osm import osm_layout
-    from sim.world import build_world
+    from urbansg.sources.sim.osm import osm_layout
+    from urbansg.sources.sim.world import build_world
 
     return build_world(osm_layout(osm_path, seed=2), seed=2)
 
@@ -89,7 +89,7 @@ def test_world_frame_is_metric_around_the_bounds_centre(oxford):
 
 
 def test_kerb_objects_stand_off_the_carriageways(oxford):
-    from sim.furniture import clearance
+    from urbansg.sources.sim.furniture import clearance
 
     pts = np.array([o.center[:2] for o in oxford.objects if o.kind in ("pole", "traffic_sign")])
     assert np.all(clearance(pts, oxford.layout.streets) > 0.5)

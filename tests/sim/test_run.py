@@ -8,12 +8,12 @@ import pytest
 from scipy.spatial.transform import Rotation
 from typer.testing import CliRunner
 
-from datasets.tum import read_tum, write_tum
-from sim.lidar import LidarModel
-from sim.procedural import procedural_layout
-from sim.routes import GraphRoute, plan_route
-from sim.run import SimConfig, Simulation
-from sim.world import build_world
+from urbansg.sources.tum import read_tum, write_tum
+from urbansg.sources.sim.lidar import LidarModel
+from urbansg.sources.sim.procedural import procedural_layout
+from urbansg.sources.sim.routes import GraphRoute, plan_route
+from urbansg.sources.sim.run import SimConfig, Simulation
+from urbansg.sources.sim.world import build_world
 
 FAST = dict(agents=2, frames=2, cameras=1, camera_width=64, camera_height=36, lidar=LidarModel(azimuth_steps=300))
 
@@ -102,7 +102,7 @@ def test_a_trajectory_file_is_followed_as_given(small_world, tmp_path):
 
 
 def test_ground_truth_export(small_sim, tmp_path):
-    from sim.groundtruth import export_ground_truth
+    from urbansg.sources.sim.groundtruth import export_ground_truth
 
     gt = export_ground_truth(small_sim, tmp_path)
     traj = read_tum(gt / "trajectories" / "agent0.tum")

@@ -8,7 +8,7 @@ import pytest
 
 @pytest.fixture(scope="module")
 def demo_sim():
-    from datasets.spec import build_simulation
+    from urbansg.sources.spec import build_simulation
     from urbansg.demo import DemoConfig
 
     return build_simulation(DemoConfig().spec(), cameras=0)

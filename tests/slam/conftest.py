@@ -20,7 +20,7 @@ def sim_keyframes(pytestconfig):
     # Windows chosen around the routes' overlaps (agent0 meets agent1 at its keyframes ~43-111, agent2 ~110-183).
     params = dict(spec="sim:procedural?seed=3", agents=3, spacing=4.0, max_keyframes=(85, 50, 40), azimuth_steps=700,
                   start_keyframe=(35, 15, 80), seed=1)
-    import sim
+    import urbansg.sources.sim as sim
 
     sources = [Path(slam.simdata.__file__), *sorted(Path(sim.__file__).parent.glob("*.py"))]
     source = b"".join(p.read_bytes() for p in sources)
@@ -36,7 +36,7 @@ def sim_keyframes(pytestconfig):
 @pytest.fixture(scope="session")
 def clean_run(sim_keyframes):
     """The engine over the simulated keyframes (no store), for tests that compare against it."""
-    from slam.config import SlamConfig
+    from urbansg.core.slam_config import SlamConfig
     from slam_testkit import run_engine
 
     return run_engine(sim_keyframes, SlamConfig())
@@ -45,7 +45,7 @@ def clean_run(sim_keyframes):
 @pytest.fixture(scope="session")
 def subset_run(sim_keyframes):
     """The engine over the first 120 keyframes (batch size 8), the reference of the store and restart tests."""
-    from slam.config import SlamConfig
+    from urbansg.core.slam_config import SlamConfig
     from slam_testkit import SUBSET, run_engine
 
     return run_engine(sim_keyframes, SlamConfig(batch_keyframes=8), records=sim_keyframes.records[:SUBSET])
@@ -60,7 +60,7 @@ def opposite_keyframes(pytestconfig):
     import pickle
     from pathlib import Path
 
-    import sim
+    import urbansg.sources.sim as sim
     import slam.simdata
     from slam.simdata import simulate_keyframes
 

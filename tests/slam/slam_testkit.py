@@ -3,10 +3,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from slam.config import SlamConfig
+from urbansg.core.slam_config import SlamConfig
 from slam.engine import SlamEngine
 from slam.metrics import ate_rmse
-from urbansg.geometry import inverse, pose_error
+from urbansg.core.geometry import inverse, pose_error
 
 
 SUBSET = 120  # keyframes of the store and restart tests (the first map join happens within them)

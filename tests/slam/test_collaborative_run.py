@@ -7,7 +7,7 @@ import pytest
 
 from graph_store import open_store, slam_tables
 from graph_store.migrate import upgrade_to_head
-from slam.config import SlamConfig
+from urbansg.core.slam_config import SlamConfig
 from slam.engine import LoopEdge, SlamEngine
 from slam.export import export_trajectories
 from slam.simdata import write_keyframes

@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 
 from slam import scancontext as sc
-from slam.config import SlamConfig
+from urbansg.core.slam_config import SlamConfig
 from slam.verification import prepare_for_matching, static_points, verify_loop
 from slam_testkit import labels_of
-from urbansg.geometry import pose_error, pose_from_xy_yaw
+from urbansg.core.geometry import pose_error, pose_from_xy_yaw
 
 
 def _by_key(sim):

@@ -6,9 +6,9 @@ import dataclasses
 
 import numpy as np
 
-from slam.config import SlamConfig
+from urbansg.core.slam_config import SlamConfig
 from slam_testkit import edge_error, run_engine
-from urbansg.geometry import pose_error
+from urbansg.core.geometry import pose_error
 
 
 def _perfect_odometry(sim):

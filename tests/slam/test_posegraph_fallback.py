@@ -3,9 +3,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from slam.config import SlamConfig
+from urbansg.core.slam_config import SlamConfig
 from slam.posegraph import PoseGraph
-from urbansg.geometry import pose_from_xy_yaw
+from urbansg.core.geometry import pose_from_xy_yaw
 
 
 class _FailingOnce:

@@ -6,7 +6,7 @@ import pytest
 
 from graph_store import slam_tables
 from graph_store.migrate import downgrade_engine, head_revision, upgrade_engine
-from graph_store.records import AgentTransformRecord, KeyframePoseRecord
+from urbansg.core.records import AgentTransformRecord, KeyframePoseRecord
 from helpers import keyframe_record, random_pose
 
 

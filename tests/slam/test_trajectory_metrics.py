@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from slam.metrics import ate_rmse, kitti_relative_error
-from urbansg.geometry import pose_from_xy_yaw
+from urbansg.core.geometry import pose_from_xy_yaw
 
 
 def _trajectory(n=200, seed=0, turn=0.05):

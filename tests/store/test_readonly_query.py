@@ -10,9 +10,9 @@ import pytest
 
 from graph_store import open_store
 from graph_store.readonly import run_readonly_query
-from urbansg.results import format_result
+from urbansg.core.results import format_result
 from helpers import keyframe_record
-from urbansg.errors import StoreError
+from urbansg.core.errors import StoreError
 
 
 @pytest.fixture

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import sqlalchemy as sa
 
-from graph_store.records import AgentTransformRecord, Box3, KeyframePoseRecord
+from urbansg.core.records import AgentTransformRecord, Box3, KeyframePoseRecord
 from helpers import keyframe_record, observation_batch
 
 
@@ -92,7 +92,7 @@ def test_events_view_lists_nodes(store, city):
 
 
 def test_read_only_queries_through_an_open_store(store, city):
-    from urbansg.errors import StoreError
+    from urbansg.core.errors import StoreError
 
     def readonly_query(store, sql):
         return store.user_sql().run(sql, max_rows=100, timeout_s=10)

@@ -7,9 +7,9 @@ import sqlalchemy as sa
 
 from graph_store import open_store
 from graph_store.migrate import current_revision, downgrade_engine, head_revision, upgrade_engine, upgrade_to_head
-from graph_store.records import AgentTransformRecord, Box3, KeyframePoseRecord, WriteStatus
+from urbansg.core.records import AgentTransformRecord, Box3, KeyframePoseRecord, WriteStatus
 from helpers import keyframe_record, observation_batch
-from urbansg.errors import InvariantError, NotFoundError, SchemaVersionError
+from urbansg.core.errors import InvariantError, NotFoundError, SchemaVersionError
 
 
 def test_empty_database_is_refused_with_upgrade_hint(empty_store_url):

@@ -7,8 +7,8 @@ from matplotlib.colors import to_rgb
 from matplotlib.image import imread
 
 from graph_store import open_store
-from viz import render
-from viz.scene_data import scene_as_of
+from urbansg.viz import render
+from urbansg.viz.scene_data import scene_as_of
 
 
 def colour_near(img: np.ndarray, ax, xy, colour: str, radius: int = 3, tol: float = 0.08) -> bool:

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from urbansg.errors import ValidationError
-from viz.scene_data import scene_as_of, scene_history
+from urbansg.core.errors import ValidationError
+from urbansg.viz.scene_data import scene_as_of, scene_history
 from viz_city import tiny_graph
 
 

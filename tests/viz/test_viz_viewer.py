@@ -9,8 +9,8 @@ import shutil
 import pytest
 
 from graph_store import open_store
-from viz.scene_data import scene_as_of
-from viz.viewer import write_viewer
+from urbansg.viz.scene_data import scene_as_of
+from urbansg.viz.viewer import write_viewer
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 CHROMEDRIVER = shutil.which("chromedriver")

@@ -14,7 +14,7 @@ from itertools import count
 import numpy as np
 
 from graph_store import slam_tables
-from graph_store.records import (
+from urbansg.core.records import (
     AgentTransformRecord, Box3, DynamicObservationRecord, KeyframePoseRecord, KeyframeRecord,
     ObservationBatchRecord, StaticObservationRecord,
 )
@@ -116,9 +116,9 @@ def simulated_city(store, blocks=(4, 4), block_size: float = 90.0, n_agents: int
                    route_m: float = 400.0, seed: int = 3) -> dict:
     """A procedural city driven by ``n_agents``; two pose revisions (unjoined, joined) and the builder after each."""
     from scenegraph.builder import SceneGraphBuilder
-    from sim.procedural import procedural_layout
-    from sim.routes import overlapping_routes
-    from sim.world import WorldParams, build_world
+    from urbansg.sources.sim.procedural import procedural_layout
+    from urbansg.sources.sim.routes import overlapping_routes
+    from urbansg.sources.sim.world import WorldParams, build_world
 
     world = build_world(procedural_layout(seed, blocks=blocks, block_size=block_size), seed=seed,
                         params=WorldParams(street_tree_probability=0.25))

@@ -1,4 +1,0 @@
-"""Frame sources behind one interface: the simulator, KITTI odometry, Oxford Radar RobotCar.
-
-Open any of them with ``datasets.spec.open_dataset(spec)``.
-"""

@@ -1,0 +1,100 @@
+"""One configuration model for every component, read from ``URBANSG_*`` environment variables.
+
+Nested sections use ``__`` in the variable name, e.g. ``URBANSG_INGEST__MAX_POINTS=200000``.
+``urbansg config`` prints the effective configuration.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from pydantic import BaseModel, Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from urbansg.core.errors import ConfigError
+
+
+class IngestSettings(BaseModel):
+    """Limits and behaviour of the gRPC ingest tier (documented in proto/urbansg/v1/ingest.proto)."""
+
+    max_points: int = Field(500_000, description="most points in one keyframe scan")
+    max_message_bytes: int = Field(16 * 1024 * 1024, description="largest gRPC message accepted")
+    max_observations: int = Field(1_000, description="most observations in one batch")
+    max_object_points: int = Field(50_000, description="most points of one static-object observation")
+    max_label_chars: int = Field(200, description="longest free-text label")
+    max_future_s: float = Field(300.0, description="keyframe stamps further ahead of the server clock are OUT_OF_RANGE")
+    max_past_s: float = Field(10 * 365 * 86400.0, description="keyframe stamps older than this are OUT_OF_RANGE")
+    rotation_tolerance: float = Field(1e-4, description="max |R^T R - I| and |det R - 1| for a proper rotation")
+    server_deadline_s: float = Field(10.0, description="deadline applied to a call that brings none")
+    max_ingest_calls: int = Field(64, description="concurrent RegisterAgent/Submit/Stream calls; further ones get RESOURCE_EXHAUSTED at once")
+    max_ingest_calls_per_caller: int = Field(16, description="... of which one token (or, insecure, one connection) may hold")
+    max_query_calls: int = Field(16, description="concurrent query and GetLatest calls (their own slots: never ingest's)")
+    max_query_calls_per_caller: int = Field(8, description="... of which one token may hold")
+    max_subscriptions: int = Field(32, description="concurrent Transforms.Subscribe and SubscribeEvents streams")
+    max_subscriptions_per_caller: int = Field(4, description="... of which one token may hold")
+    max_open_calls: int = Field(16, description="concurrent unauthenticated health checks")
+    max_open_streams: int = Field(8, description="concurrent unauthenticated streams (health watches, reflection)")
+    open_stream_max_s: float = Field(300.0, description="an unauthenticated stream is closed after this long")
+    open_stream_idle_s: float = Field(30.0, description="a reflection stream that sends nothing this long is closed")
+    idle_stream_s: float = Field(600.0, description="a request stream (ingest Stream) that sends nothing this long is closed")
+    write_queue_size: int = Field(512, description="messages waiting for the writer; beyond it RESOURCE_EXHAUSTED")
+    write_batch_max: int = Field(64, description="messages committed together in one transaction")
+    queue_wait_s: float = Field(0.5, description="how long a full write queue may block a caller before RESOURCE_EXHAUSTED")
+
+
+class QuerySettings(BaseModel):
+    statement_timeout_s: float = Field(30.0, description="read-only SQL statement timeout")
+    max_rows: int = Field(10_000, description="most rows returned by a read-only SQL query")
+    sql_reader_url: str | None = Field(None, description="PostgreSQL login for user SQL (default: the store URL as "
+                                                         "user urbansg_sql_reader, no password); see docs/SECURITY.md")
+
+
+class StoreSettings(BaseModel):
+    duckdb_memory_limit: str = Field("4GB", description="DuckDB's memory cap in the server process (DuckDB's own "
+                                                        "default is 80 % of RAM); spills to its temp directory beyond")
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="URBANSG_", env_nested_delimiter="__", extra="ignore")
+
+    db: str = Field("duckdb:///urbansg.duckdb", description="store URL: duckdb:///PATH or postgresql://...")
+    listen: str = Field("127.0.0.1:50051", description="HOST:PORT the gRPC server binds")
+    tokens: str | None = Field(None, description="bearer tokens as 'agent_id=token,...' ('*reader=token' for read scope)")
+    tokens_file: Path | None = Field(None, description="JSON file {token: {agent_id, scopes}} or {agent_id: token}")
+    insecure: bool = Field(False, description="development only: no authentication; refused on non-loopback addresses")
+    tls_cert: Path | None = Field(None, description="PEM certificate chain: serve TLS instead of plaintext")
+    tls_key: Path | None = Field(None, description="PEM private key for tls_cert")
+    slam: bool = Field(True, description="`urbansg serve` also runs the SLAM worker (a thread on DuckDB, a process on PostgreSQL)")
+    scenegraph: bool = Field(True, description="`urbansg serve` also runs the scene-graph builder (thread on DuckDB, process on PostgreSQL)")
+    data: Path | None = Field(None, description="folder of the shared real data (KITTI, OSM) for tests and demos")
+    ingest: IngestSettings = IngestSettings()
+    query: QuerySettings = QuerySettings()
+    store: StoreSettings = StoreSettings()
+
+
+def load_settings(**overrides) -> Settings:
+    """Settings from the environment, with explicit overrides (e.g. CLI options) on top; a bad value is a
+    ConfigError naming the setting and its URBANSG_* variable."""
+    from pydantic import ValidationError
+
+    clean = {k: v for k, v in overrides.items() if v is not None}
+    try:
+        return Settings(**clean)
+    except ValidationError as exc:
+        raise ConfigError(_config_problem(exc)) from None
+
+
+def _config_problem(exc) -> str:
+    error = exc.errors()[0]
+    path = ".".join(str(p) for p in error["loc"])
+    variable = "URBANSG_" + "__".join(str(p).upper() for p in error["loc"])
+    more = f" (and {len(exc.errors()) - 1} more)" if len(exc.errors()) > 1 else ""
+    return f"bad configuration: {path} ({variable}): {error['msg']}, got {error.get('input')!r}{more}"
+
+
+def dump_settings(settings: Settings) -> str:
+    """The effective configuration as JSON, secrets masked."""
+    data = json.loads(settings.model_dump_json())
+    if data.get("tokens"):
+        data["tokens"] = "***"
+    return json.dumps(data, indent=2, sort_keys=True)

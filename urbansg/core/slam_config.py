@@ -1,0 +1,70 @@
+"""The SLAM worker's one configuration model (defaults from ../shared/REFERENCE.md, tuned in docs/SLAM.md).
+
+A pydantic model so it can be nested in ``urbansg.core.config.Settings`` (``URBANSG_SLAM__...``) later.
+"""
+from __future__ import annotations
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class SlamConfig(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    # -- Scan Context (Kim & Kim 2018) -------------------------------------------------------
+    sc_rings: int = Field(20, description="radial bins of the descriptor")
+    sc_sectors: int = Field(60, description="azimuthal bins of the descriptor")
+    sc_max_radius: float = Field(80.0, description="points beyond this range (m) are ignored")
+    sc_height_offset: float = Field(2.0, description="added to z so ground returns are positive (sensor ~1.8 m up)")
+    sc_candidates: int = Field(10, description="ring-key nearest neighbours compared by column-shift distance")
+    sc_exclude_recent: int = Field(10, description="the querying agent's own most recent keyframes never match")
+    sc_threshold: float = Field(0.35, description="column-shift distance below which a candidate is verified")
+    sc_min_travel_same_agent: float = Field(100.0, description="own-trajectory candidates must be this far back (m)")
+    sc_same_map_max_dist: float = Field(50.0, description="a candidate in the query's own map must be this close (m)")
+    ring_key_search: str = Field("faiss", description="'faiss' (IndexFlatL2) or 'brute' (numpy, for tests)")
+
+    # -- proximity candidates within a joined map -----------------------------------------------
+    prox_radius: float = Field(25.0, description="candidates within this distance of the current estimate (m)")
+    prox_min_travel: float = Field(100.0, description="own keyframes must be this much travel apart (m)")
+    loop_min_spacing: float = Field(20.0, description="travel (m) between accepted loop edges of one agent")
+
+    # -- verification (small_gicp GICP) -------------------------------------------------------
+    scan_voxel: float = Field(0.5, description="voxel size (m) of scans prepared for verification")
+    verify_coarse_corr: float = Field(10.0, description="max correspondence (m) of the first GICP stage")
+    verify_fine_corr: float = Field(1.0, description="max correspondence (m) of the refining GICP stage")
+    verify_max_fitness: float = Field(0.7, description="accept when the mean squared residual within 5 m <= this")
+    verify_fitness_gate: float = Field(5.0, description="residual gate (m) of the fitness score")
+    verify_min_inlier_ratio: float = Field(0.5, description="fraction of source points within fine correspondence")
+    verify_max_translation: float = Field(12.0, description="a place match further apart than this (m) is rejected")
+    verify_min_eigenvalue: float = Field(10.0, description="reject a match whose GICP Hessian has a direction weaker than this per inlier (0: off): in a street canyon the offset along the street is unconstrained (docs/SLAM.md)")
+    verify_half_turn: bool = Field(True, description="when a Scan Context match fails from its yaw, verify it again turned by 180 deg: a straight street looks alike from both directions, so the best column shift of a view driven the other way is often the wrong half turn")
+    join_confirmations: int = Field(2, description="a loop that would join two maps is applied only when this many more keyframe pairs across the two maps (the query agent's earlier keyframes, or the target agent's neighbours; >= join_confirm_spacing apart) also match the other map at the transform it implies (sequence consistency; 0: off)")
+    verify_max_fitness_join: float = Field(1.2, description="fitness limit of matches between two maps when joins are confirmed (join_confirmations > 0): a view driven the other way sees the other sides of things (docs/SLAM.md, 'Opposite directions')")
+    join_confirm_spacing: float = Field(6.0, description="travel (m) between the keyframes that confirm a map join")
+    join_confirm_t: float = Field(1.0, description="a confirming match must land within this (m) of the joining loop's prediction")
+    join_confirm_r: float = Field(2.0, description="... and within this (deg)")
+    join_pending_m: float = Field(30.0, description="a verified join that is not yet confirmed is retried as new keyframes arrive, until the query agent drove this much further (m); the confirmations of its tries add up")
+    join_confirm_max_dist: float = Field(10.0, description="a confirming keyframe's predicted position must be this close (m) to a keyframe of the other map")
+    verify_threads: int = Field(1, description="small_gicp alignment threads (1 keeps results bit-for-bit reproducible)")
+    verify_max_iterations: int = Field(20, description="GICP iterations per stage (wrong places rarely converge)")
+    prepare_threads: int = Field(2, description="threads for covariance estimation (per point, so deterministic)")
+    drop_dynamic: bool = Field(True, description="drop car/person/bicyclist and moving-class points before matching")
+    scan_cache_size: int = Field(2000, description="prepared scans kept in memory (others are read from the store)")
+
+    # -- back end (GTSAM) -------------------------------------------------------------------
+    odom_sigma_t: float = Field(0.1, description="odometry edge translation sigma (m)")
+    odom_sigma_r: float = Field(0.01, description="odometry edge rotation sigma (rad)")
+    loop_sigma_t: float = Field(0.1, description="loop edge translation sigma (m)")
+    loop_sigma_r: float = Field(0.01, description="loop edge rotation sigma (rad)")
+    robust_kernel: str = Field("cauchy", description="'cauchy', 'huber' or 'none' on loop edges")
+    robust_k: float = Field(1.0, description="kernel width in whitened units")
+    prior_sigma: float = Field(1e-4, description="prior fixing each map's anchor keyframe")
+    batch_every: int = Field(1000, description="re-optimise in batch (LM) every N keyframes; 0 = only on map joins")
+    isam_extra_updates: int = Field(2, description="extra ISAM2 iterations after a loop edge")
+    anchor_pose: tuple[float, ...] | None = Field(
+        None, description="T_world_keyframe of the first agent's first keyframe as tx,ty,tz,qw,qx,qy,qz (default I)")
+
+    # -- worker loop ------------------------------------------------------------------------
+    batch_keyframes: int = Field(50, description="keyframes read per store poll (one revision per batch)")
+    poll_interval_s: float = Field(0.2, description="sleep when no new keyframes arrived")
+    publish_min_t: float = Field(0.005, description="a keyframe pose moving less than this (m) is not re-published")
+    publish_min_r: float = Field(0.0005, description="... and rotating less than this (rad)")

@@ -1,0 +1,143 @@
+"""Assembling and running the gRPC server: ingest + transforms services, health, reflection."""
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+from concurrent import futures
+
+import grpc
+from grpc_health.v1 import health, health_pb2, health_pb2_grpc
+from grpc_reflection.v1alpha import reflection
+
+from graph_store import open_store
+from graph_store.migrate import upgrade_to_head
+from graph_store.store import Store
+from ingest.admission import AdmissionInterceptor, thread_pool_size
+from ingest.auth import Authenticator, TokenRegistry, is_loopback as _is_loopback, require_safe_binding
+from ingest.servicers import IngestCore, IngestServicer, TransformsServicer
+from urbansg.workers import WorkerSupervisor, scene_graph_builder, slam_worker
+from ingest.writer import IngestWriter
+from urbansg.core.config import Settings
+from urbansg.core.errors import UrbansgError
+from urbansg.v1 import ingest_pb2, ingest_pb2_grpc, transforms_pb2, transforms_pb2_grpc
+
+log = logging.getLogger(__name__)
+SERVICE_NAMES = (
+    ingest_pb2.DESCRIPTOR.services_by_name["IngestService"].full_name,
+    transforms_pb2.DESCRIPTOR.services_by_name["TransformsService"].full_name,
+)
+
+
+def authenticator_for(settings: Settings) -> Authenticator:
+    require_safe_binding(settings.listen, settings.insecure)
+    if settings.insecure:
+        log.warning("INSECURE development mode: no authentication on %s", settings.listen)
+        return Authenticator(None)
+    registry = TokenRegistry.from_settings(settings)
+    if not len(registry):
+        raise UrbansgError("no bearer tokens configured: set URBANSG_TOKENS='agent1=TOKEN,...' or --tokens-file FILE "
+                           "(or --insecure for loopback-only development)")
+    return Authenticator(registry)
+
+
+class IngestServer:
+    """The running server. ``port`` is the bound port (useful with listen port 0)."""
+
+    def __init__(self, settings: Settings, store: Store):
+        limits = settings.ingest
+        self.settings = settings
+        self.store = store
+        self.stopping = threading.Event()
+        self.authenticator = authenticator_for(settings)
+        # before any untrusted call: DuckDB loses file access and gets its memory cap; user SQL gets its login
+        store.confine_for_serving(settings.store.duckdb_memory_limit)
+        store.user_sql(settings.query.sql_reader_url)
+        self.writer = IngestWriter(store, limits.write_queue_size, limits.write_batch_max, limits.queue_wait_s)
+        self.health = health.HealthServicer()
+        self.server = grpc.server(
+            futures.ThreadPoolExecutor(max_workers=thread_pool_size(limits), thread_name_prefix="grpc"),
+            interceptors=[AdmissionInterceptor(self.authenticator, limits)],
+            # admission (ingest.admission) refuses per class; this only bounds calls queued for a thread
+            maximum_concurrent_rpcs=4 * thread_pool_size(limits),
+            options=[("grpc.max_receive_message_length", limits.max_message_bytes),
+                     ("grpc.max_send_message_length", limits.max_message_bytes),
+                     ("grpc.so_reuseport", 0)])
+        core = IngestCore(self.writer, limits)
+        ingest_pb2_grpc.add_IngestServiceServicer_to_server(
+            IngestServicer(store, core, self.authenticator), self.server)
+        transforms_pb2_grpc.add_TransformsServiceServicer_to_server(
+            TransformsServicer(store, self.authenticator, self.stopping), self.server)
+        # the query service shares this Store: DuckDB allows only one process to open the file for writing
+        from api.servicer import add_to_server as add_query_service
+        self.service_names = (*SERVICE_NAMES, add_query_service(self.server, store, self.authenticator, self.stopping))
+        health_pb2_grpc.add_HealthServicer_to_server(self.health, self.server)
+        reflection.enable_server_reflection((*self.service_names, health.SERVICE_NAME, reflection.SERVICE_NAME),
+                                            self.server)
+        self.port = _bind(self.server, settings)
+        self.supervisor: WorkerSupervisor | None = None  # made by start(): it restarts failed workers
+        self.workers = [make(store, self.stopping) for enabled, make in
+                        ((settings.slam, slam_worker), (settings.scenegraph, scene_graph_builder)) if enabled]
+        if self.port == 0:
+            raise UrbansgError(f"cannot listen on {settings.listen} (address in use or invalid)")
+
+    def start(self) -> "IngestServer":
+        self.writer.start()
+        self.server.start()
+        for name in ("", *self.service_names):
+            self.health.set(name, health_pb2.HealthCheckResponse.SERVING)
+
+        def report_workers(all_alive: bool) -> None:  # overall health: NOT_SERVING while a hosted worker is down
+            status = health_pb2.HealthCheckResponse
+            self.health.set("", status.SERVING if all_alive else status.NOT_SERVING)
+
+        self.supervisor = WorkerSupervisor(self.workers, self.stopping, report_workers).start()
+        log.info("urbansg serving on port %d (%s)", self.port, self.store.url)
+        return self
+
+    def stop(self, grace_s: float = 10.0) -> None:
+        """Refuse new calls, let in-flight ones finish (up to grace_s), commit the queue, close the store."""
+        self.health.enter_graceful_shutdown()
+        self.stopping.set()
+        self.server.stop(grace_s).wait()
+        if self.supervisor is not None:  # no restarts from here on
+            self.supervisor.stop()
+        for worker in self.workers:
+            worker.stop()
+        self.writer.stop()
+        self.store.close()
+
+
+def _bind(server: grpc.Server, settings: Settings) -> int:
+    if bool(settings.tls_cert) != bool(settings.tls_key):
+        raise UrbansgError("TLS needs both --tls-cert and --tls-key (URBANSG_TLS_CERT, URBANSG_TLS_KEY)")
+    if not settings.tls_cert:
+        if not settings.insecure and not _is_loopback(settings.listen):
+            log.warning("serving plaintext gRPC on %s: bearer tokens cross the network unencrypted; "
+                        "give --tls-cert/--tls-key", settings.listen)
+        return server.add_insecure_port(settings.listen)
+    try:
+        credentials = grpc.ssl_server_credentials([(settings.tls_key.read_bytes(), settings.tls_cert.read_bytes())])
+    except OSError as exc:
+        raise UrbansgError(f"cannot read the TLS key or certificate: {exc}") from exc
+    return server.add_secure_port(settings.listen, credentials)
+
+
+def run_server(settings: Settings, *, upgrade: bool = False) -> None:
+    """Serve until SIGTERM or SIGINT, then drain."""
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    if upgrade:
+        upgrade_to_head(settings.db)
+    store = open_store(settings.db)
+    try:
+        server = IngestServer(settings, store).start()
+    except BaseException:
+        store.close()
+        raise
+    print(f"urbansg serving {settings.db} on {settings.listen.rsplit(':', 1)[0]}:{server.port}", flush=True)
+    done = threading.Event()
+    for signum in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(signum, lambda *_: done.set())
+    done.wait()
+    log.info("shutting down: draining in-flight calls")
+    server.stop()

@@ -1,0 +1,121 @@
+"""Dataset spec strings accepted everywhere.
+
+  sim:procedural?seed=3&agents=3&frames=50      seeded procedural city
+  sim:osm:PATH?seed=1                             world built from an OpenStreetMap file
+  kitti:PATH                                      KITTI odometry sequence folder
+  robotcar:PATH                                   Oxford Radar RobotCar session folder
+
+Sim query keys (and keyword options, which win): seed, agents, frames, cameras, width, height, hfov,
+speed, corner_accel, stagger, blocks, nthreads, mask_stride, routes, rolling (1: the LiDAR sweep rolls with the
+vehicle, motion distortion as a real spinning sensor has; sim.lidar), trajectory (TUM file; repeatable as a list).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+from urllib.parse import parse_qsl
+
+from urbansg.sources.base import DatasetError, FrameSource
+
+_INT_KEYS = {"seed", "agents", "frames", "cameras", "width", "height", "blocks", "nthreads", "mask_stride", "rolling"}
+_FLOAT_KEYS = {"hfov", "speed", "stagger", "corner_accel"}
+
+
+@dataclass(frozen=True)
+class DatasetSpec:
+    kind: str  # "sim-procedural" | "sim-osm" | "kitti" | "robotcar"
+    path: str | None
+    options: dict
+
+
+def parse_spec(spec: str) -> DatasetSpec:
+    body, _, query = spec.partition("?")
+    options: dict = {}
+    for key, value in parse_qsl(query, keep_blank_values=True):
+        if key in _INT_KEYS:
+            options[key] = int(value)
+        elif key in _FLOAT_KEYS:
+            options[key] = float(value)
+        elif key == "routes":
+            options[key] = value
+        elif key == "trajectory":
+            options.setdefault("trajectories", []).append(value)
+        else:
+            raise DatasetError(f"dataset spec {spec!r}: unknown option {key!r}")
+    scheme, _, rest = body.partition(":")
+    if scheme == "sim":
+        sub, _, path = rest.partition(":")
+        if sub == "procedural":
+            return DatasetSpec("sim-procedural", None, options)
+        if sub == "osm" and path:
+            return DatasetSpec("sim-osm", path, options)
+    elif scheme in ("kitti", "robotcar") and rest:
+        if options:
+            raise DatasetError(f"dataset spec {spec!r}: {scheme} takes no options")
+        return DatasetSpec(scheme, rest, options)
+    raise DatasetError(f"dataset spec {spec!r}: expected sim:procedural, sim:osm:PATH, kitti:PATH or robotcar:PATH")
+
+
+@lru_cache(maxsize=4)
+def _world(kind: str, path: str | None, seed: int, blocks: int):
+    from urbansg.sources.sim.osm import osm_layout
+    from urbansg.sources.sim.procedural import procedural_layout
+    from urbansg.sources.sim.world import WorldParams, build_world
+
+    if kind == "sim-osm":
+        return build_world(osm_layout(path, seed=seed), seed=seed)
+    return build_world(procedural_layout(seed, blocks=(blocks, blocks)), seed=seed,
+                       params=WorldParams(street_tree_probability=0.25))
+
+
+def build_simulation(spec: str, **opts):
+    """The Simulation behind a sim spec (keyword options override the query string)."""
+    from urbansg.sources.sim.lidar import LidarModel
+    from urbansg.sources.sim.run import SimConfig, Simulation
+
+    parsed = parse_spec(spec)
+    if not parsed.kind.startswith("sim"):
+        raise DatasetError(f"{spec!r} is not a simulator spec")
+    o = {**parsed.options, **{k: v for k, v in opts.items() if v is not None}}
+    if "trajectory" in o:
+        o["trajectories"] = [o.pop("trajectory")] if isinstance(o.get("trajectory"), str) else list(o.pop("trajectory"))
+    seed = int(o.get("seed", 1))
+    world = _world(parsed.kind, parsed.path, seed, int(o.get("blocks", 5)))
+    config = SimConfig(
+        seed=seed, agents=int(o.get("agents", 3)), frames=int(o.get("frames", 50)), cameras=int(o.get("cameras", 4)),
+        camera_width=int(o.get("width", 640)), camera_height=int(o.get("height", 360)),
+        camera_hfov_deg=float(o.get("hfov", 90.0)), speed=float(o.get("speed", 8.0)),
+        stagger_s=float(o.get("stagger", 3.0)), corner_accel=float(o.get("corner_accel", 3.0)),
+        trajectories=tuple(o.get("trajectories", ())),
+        nthreads=int(o.get("nthreads", 0)), mask_stride=int(o.get("mask_stride", 4)),
+        routes=str(o.get("routes", "auto")),
+        lidar=LidarModel(rolling=bool(int(o.get("rolling", 0)))),
+    )
+    return Simulation(world, config)
+
+
+def open_agents(spec: str, **opts) -> tuple[FrameSource, ...]:
+    """One FrameSource per agent (real datasets: one)."""
+    parsed = parse_spec(spec)
+    if parsed.kind.startswith("sim"):
+        from urbansg.sources.simsource import SimAgentSource
+
+        sim = build_simulation(spec, **opts)
+        return tuple(SimAgentSource(sim, i, spec.partition("?")[0]) for i in range(sim.n_agents))
+    if opts.get("trajectory") or opts.get("trajectories"):
+        raise DatasetError(f"{spec!r}: --trajectory applies to simulated datasets only")
+    if parsed.kind == "kitti":
+        from urbansg.sources.kitti import KittiSequence
+
+        return (KittiSequence(parsed.path),)
+    from urbansg.sources.robotcar import RobotcarSequence
+
+    return (RobotcarSequence(parsed.path),)
+
+
+def open_dataset(spec: str, agent: int = 0, **opts) -> FrameSource:
+    """The FrameSource of one agent of a spec (agent 0 by default)."""
+    sources = open_agents(spec, **opts)
+    if not 0 <= agent < len(sources):
+        raise DatasetError(f"{spec!r}: agent {agent} not in 0..{len(sources) - 1}")
+    return sources[agent]
