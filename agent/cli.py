@@ -22,13 +22,14 @@ def register(app: typer.Typer) -> None:
         max_frames: Optional[int] = typer.Option(None, help="process at most this many frames"),
         time_offset: Optional[float] = typer.Option(None, help="seconds added to source stamps (default: chosen at start)"),
         dry_run: bool = typer.Option(False, help="run the pipeline without a server and print the summary"),
-        dump_config: bool = typer.Option(False, help="print the effective agent configuration and exit"),
+        dump_config: bool = typer.Option(False, help="print the effective agent section of the configuration and exit"),
         progress: bool = typer.Option(True, help="progress bar on stderr"),
     ) -> None:
         """Odometry, keyframes and open-vocabulary perception on each frame, streamed to --server."""
-        from urbansg.core.agent_config import AgentConfig, dump_config as dump
+        from urbansg.core.agent_config import dump_config as dump
+        from urbansg.core.config import load_settings
 
-        config = AgentConfig()
+        config = load_settings().agent
         if dump_config:
             typer.echo(dump(config))
             return

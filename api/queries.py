@@ -7,47 +7,14 @@ threshold and pushes them back into SQL as a label list, so it combines with k-n
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-
 from graph_store import queries as store_queries
-from urbansg.core.results import QueryResult
-from urbansg.core.records import GraphEvent, NodeHistory, NodeVersion
+from urbansg.core.results import FindResult, NodeMatch, NodeQuery, QueryResult
+from urbansg.core.records import GraphEvent, NodeHistory
 from graph_store.scene_reads import current_revision
 from urbansg.core.errors import NotFoundError, ValidationError
 
 MAX_LIMIT = 100_000
 MAX_K = 10_000
-
-
-@dataclass(frozen=True)
-class NodeQuery:
-    """All given filters combine (AND). Distances are 2D (x, y) metres in the world frame."""
-    box: tuple[float, float, float, float] | None = None  # min_x, min_y, max_x, max_y
-    near: tuple[float, float] | None = None
-    radius: float | None = None  # within this distance of ``near``
-    k: int | None = None  # the k nearest to ``near``
-    near_node: int | None = None  # on or near this road / intersection (any node) ...
-    node_distance: float = 0.0  # ... within this distance of it
-    layer: str | None = None
-    label: str | None = None  # exact label
-    text: str | None = None  # open-vocabulary text ...
-    min_score: float = 0.5  # ... matching labels with cosine similarity >= this
-    revision: int | None = None  # as of this graph revision
-    at_time: float | None = None  # as of the newest revision created at or before this time (Unix s)
-    limit: int = 1000
-
-
-@dataclass(frozen=True)
-class NodeMatch:
-    node: NodeVersion
-    distance: float | None  # to ``near``, else to ``near_node``; None without either
-    text_score: float | None  # cosine similarity of the label to ``text``
-
-
-@dataclass(frozen=True)
-class FindResult:
-    revision: int  # the graph revision the answer is as of
-    matches: tuple[NodeMatch, ...]
 
 
 def _finite(field: str, value: float) -> float:

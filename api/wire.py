@@ -3,9 +3,8 @@ from __future__ import annotations
 
 import json
 
-from api.queries import FindResult, NodeMatch, NodeQuery
 from urbansg.core.records import Box3, GraphEvent, NodeHistory, NodeVersion
-from urbansg.core.results import QueryResult, exact_text
+from urbansg.core.results import FindResult, NodeMatch, NodeQuery, QueryResult, exact_text
 from urbansg.v1 import common_pb2, query_pb2
 
 

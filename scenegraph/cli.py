@@ -23,14 +23,15 @@ def register(app: typer.Typer) -> None:
         from urbansg.core.config import load_settings
 
         logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-        url = load_settings(db=db).db
+        settings = load_settings(db=db)
+        url = settings.db
         if once:
             from graph_store import open_store
             from graph_store.worker_lock import worker_lock
             from scenegraph.builder import SceneGraphBuilder
 
             with open_store(url) as store, worker_lock(store, "scenegraph", wait=wait):
-                report = SceneGraphBuilder(store).step()
+                report = SceneGraphBuilder(store, settings.scenegraph).step()
             typer.echo(f"revisions {list(report.revisions)}  events {report.events}  "
                        f"placed {report.observations_placed}  keyframes moved {report.keyframes_moved}")
             return
@@ -41,4 +42,4 @@ def register(app: typer.Typer) -> None:
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, lambda *_: stop.set())
         exit_with_parent()  # when `urbansg serve` started this process
-        run_builder(url, stop, poll_s, wait=wait)
+        run_builder(url, stop, poll_s, settings.scenegraph, wait=wait)

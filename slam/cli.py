@@ -1,19 +1,10 @@
 """``urbansg slam`` (the worker) and ``urbansg export trajectories|semantic-map``; heavy imports stay inside commands."""
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Optional
 
 import typer
-
-
-def _config(path: Optional[str]):
-    from urbansg.core.slam_config import SlamConfig
-
-    if not path:
-        return SlamConfig()
-    from pathlib import Path
-
-    return SlamConfig.model_validate_json(Path(path).read_text())
 
 
 def register(app: typer.Typer) -> None:
@@ -22,7 +13,6 @@ def register(app: typer.Typer) -> None:
 
     @app.command("slam")
     def slam_cmd(db: Optional[str] = typer.Option(None, help="store URL (default: URBANSG_DB)"),
-                 config: Optional[str] = typer.Option(None, help="SlamConfig as a JSON file (defaults otherwise)"),
                  wait: bool = typer.Option(False, "--wait",
                                            help="if another SLAM worker runs on the store, wait for it to stop"),
                  ) -> None:
@@ -41,19 +31,21 @@ def register(app: typer.Typer) -> None:
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, lambda *_: stop.set())
         exit_with_parent()  # when `urbansg serve` started this process
-        run_worker(load_settings(db=db), stop, _config(config), wait)
+        settings = load_settings(db=db)
+        run_worker(settings, stop, settings.slam, wait)
 
     @export_app.command("trajectories")
     def export_trajectories_cmd(db: Optional[str] = typer.Option(None, help="store URL (default: URBANSG_DB)"),
-                                out: str = typer.Option(..., help="output folder"),
-                                config: Optional[str] = typer.Option(None, help="SlamConfig JSON (edge sigmas)")) -> None:
+                                out: str = typer.Option(..., help="output folder")) -> None:
         """Write each agent's optimised trajectory (TUM) and the pose graph (g2o, integer keys)."""
         from graph_store import open_store
         from slam.export import export_trajectories
-        from urbansg.core.config import load_settings
+        from urbansg.core.config import load_settings, write_settings
 
-        with open_store(load_settings(db=db).db, read_only=True) as store:
-            paths = export_trajectories(store, out, _config(config))
+        settings = load_settings(db=db)
+        with open_store(settings.db, read_only=True) as store:
+            paths = export_trajectories(store, out, settings.slam)
+        paths["config"] = write_settings(settings, Path(out) / "config.json")
         for name, path in paths.items():
             typer.echo(f"{name}: {path}")
 
@@ -65,9 +57,11 @@ def register(app: typer.Typer) -> None:
         """Write the map layer's semantic point cloud (world frame, coloured by class, class id per point) as PLY."""
         from graph_store import open_store
         from scenegraph.map_export import export_semantic_map
-        from urbansg.core.config import load_settings
+        from urbansg.core.config import load_settings, write_settings
 
-        with open_store(load_settings(db=db).db, read_only=True) as store:
+        settings = load_settings(db=db)
+        with open_store(settings.db, read_only=True) as store:
             result = export_semantic_map(store, out, as_of, voxel or None)
+        write_settings(settings, Path(out).with_suffix(".config.json"))
         typer.echo(f"{result.path}: {result.points} points from {result.keyframes} keyframes; points per class "
                    f"{result.classes}")

@@ -7,7 +7,7 @@ import os
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from urbansg.core.config import IngestSettings, Settings
+from urbansg.core.config import IngestSettings, ServeSettings, Settings
 from urbansg.core.records import Box3, DynamicObservationRecord, KeyframeRecord, ObservationBatchRecord, StaticObservationRecord
 
 
@@ -40,7 +40,8 @@ READER_TOKEN = "tok-reader"
 def make_settings(db_url: str, slam: bool = False, **ingest) -> Settings:
     """Test servers host the SLAM worker and the scene-graph builder only when ``slam`` is set."""
     inline = ",".join(f"{agent}={token}" for agent, token in TOKENS.items()) + f",*analyst={READER_TOKEN}"
-    return Settings(db=db_url, listen="127.0.0.1:0", tokens=inline, slam=slam, scenegraph=slam, ingest=IngestSettings(**ingest))
+    return Settings(db=db_url, listen="127.0.0.1:0", tokens=inline, serve=ServeSettings(slam=slam, scenegraph=slam),
+                    ingest=IngestSettings(**ingest))
 
 
 def synthetic_keyframe(rng: np.random.Generator, n_points: int = 20_000) -> np.ndarray:

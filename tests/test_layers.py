@@ -58,3 +58,59 @@ def test_sql_stays_in_the_store_except_the_known_debts():
             users.add(rel.as_posix())
     assert users == SQL_OUTSIDE_THE_STORE, (f"new: {sorted(users - SQL_OUTSIDE_THE_STORE)}; "
                                             f"gone (remove from the list): {sorted(SQL_OUTSIDE_THE_STORE - users)}")
+
+
+# -- the order of the floors ---------------------------------------------------------------------------------------
+# core < wire and store < clients and algorithms < workers < server < apps: a module imports only its own floor or
+# those below it (imports inside functions count). First match wins, most specific first.
+FLOORS = [
+    ("urbansg.core", 0),
+    ("urbansg.v1", 1), ("api.wire", 1), ("ingest.wire", 1), ("ingest.validate", 1), ("graph_store", 1), ("migrations", 1),
+    ("slam.worker", 3), ("slam.export", 3), ("scenegraph.builder", 3), ("scenegraph.map_export", 3),
+    ("ingest.writer", 3), ("ingest.servicers", 3), ("ingest.admission", 3), ("ingest.auth", 3), ("api.servicer", 3),
+    ("urbansg.server", 4), ("urbansg.workers", 4), ("urbansg.lifeline", 4), ("urbansg.procs", 4),
+    ("urbansg.cli", 5), ("urbansg.cli_support", 5), ("urbansg.demo", 5), ("urbansg.evaluation", 5), ("urbansg.viz", 5), ("urbansg.protogen", 5),
+    ("slam.cli", 5), ("scenegraph.cli", 5), ("agent.cli", 5), ("api.cli", 5), ("urbansg.sources.sim.cli", 5),
+    ("ingest.client", 2), ("ingest.transforms_client", 2), ("api", 2), ("agent", 2), ("slam", 2), ("scenegraph", 2),
+    ("urbansg.lidar", 2), ("urbansg.sources", 2),
+]
+FLOOR_NAMES = ["core", "wire and store", "clients and algorithms", "workers", "server", "apps"]
+VEHICLE = ("agent", "ingest.client", "ingest.transforms_client")  # runs on the car: never the store
+
+
+def _floor(module: str) -> int | None:
+    if module in PROJECT:  # a package's __init__: a docstring, lazy names
+        return 0
+    for prefix, floor in FLOORS:
+        if module == prefix or module.startswith(prefix + "."):
+            return floor
+    return None
+
+
+def _modules():
+    for path in REPO.glob("*/**/*.py"):
+        rel = path.relative_to(REPO)
+        if rel.parts[0] in PROJECT and rel.parts[:2] != ("urbansg", "v1") and rel.parts[:2] != ("migrations", "versions"):
+            name = ".".join(rel.with_suffix("").parts).removesuffix(".__init__")
+            yield name, path
+
+
+def test_every_project_module_has_a_floor():
+    assert [name for name, _ in _modules() if _floor(name) is None] == []
+
+
+def test_no_module_imports_from_a_floor_above_its_own():
+    upward = []
+    for name, path in _modules():
+        own = _floor(name)
+        for imported in _imports(path):
+            if imported.split(".")[0] in PROJECT and (floor := _floor(imported)) is not None and floor > own:
+                upward.append(f"{name} ({FLOOR_NAMES[own]}) imports {imported} ({FLOOR_NAMES[floor]})")
+    assert upward == []
+
+
+def test_the_vehicle_never_imports_the_store():
+    store = ("graph_store", "migrations", "sqlalchemy", "duckdb", "psycopg", "alembic")
+    found = [f"{name} imports {m}" for name, path in _modules() if name.startswith(VEHICLE)
+             for m in _imports(path) if m.split(".")[0] in store]
+    assert found == []

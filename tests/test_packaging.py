@@ -44,7 +44,13 @@ def test_the_wheel_carries_stubs_protos_migrations_and_assets(wheel):
         assert {f"urbansg/v1/{proto}_pb2.py", f"urbansg/v1/{proto}_pb2_grpc.py", f"urbansg/v1/{proto}.proto"} <= names
     assert "urbansg/v1/__init__.py" in names and "migrations/env.py" in names and "migrations/script.py.mako" in names
     assert any(n.startswith("migrations/versions/") for n in names)
-    assert any(n.startswith("viz/") and n.endswith(".html") for n in names)
+    assert any(n.startswith("urbansg/viz/") and n.endswith(".html") for n in names)
+
+
+def test_the_wheel_installs_eight_top_level_packages_none_named_like_a_popular_one(wheel):
+    tops = {n.split("/")[0] for n in zipfile.ZipFile(wheel).namelist() if "/" in n and ".dist-info" not in n}
+    assert tops == {"urbansg", "ingest", "slam", "graph_store", "api", "migrations", "agent", "scenegraph"}
+    assert not tops & {"datasets", "sim", "viz", "evaluation", "lidar"}  # datasets: Hugging Face's
 
 
 def test_the_metadata_admits_ranges_and_needs_no_build_tools_at_run_time(wheel):

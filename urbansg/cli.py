@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import os
 import sys
+from pathlib import Path
 from typing import Optional
 
 import click
@@ -50,18 +51,24 @@ def _version(value: bool) -> None:
 
 @app.callback()
 def _main(ctx: typer.Context,
+          config: Optional[Path] = typer.Option(None, "--config", exists=True, dir_okay=False, resolve_path=True,
+                                                help="TOML configuration file (sections as in `urbansg config`; "
+                                                     "default: URBANSG_CONFIG)"),
           debug: bool = typer.Option(False, "--debug", help="show the traceback of a failure"),
           version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
                                        help="print the version and exit")) -> None:
     ctx.obj = {"debug": debug}
+    if config is not None:  # the environment carries it to every process this command starts (hosted workers)
+        os.environ["URBANSG_CONFIG"] = str(config)
 
 
 @app.command("config")
-def config_cmd() -> None:
-    """Print the effective configuration (environment URBANSG_* applied)."""
-    from urbansg.core.config import dump_settings, load_settings
+def config_cmd(defaults: bool = typer.Option(False, "--defaults", help="the defaults alone (no file, no URBANSG_*)")
+               ) -> None:
+    """Print the whole effective configuration (defaults < --config file < URBANSG_* variables) as JSON."""
+    from urbansg.core.config import default_settings, dump_settings, load_settings
 
-    typer.echo(dump_settings(load_settings()))
+    typer.echo(dump_settings(default_settings() if defaults else load_settings()))
 
 
 @db_app.command("upgrade")
@@ -114,9 +121,10 @@ def serve_cmd(
     tokens_file: Optional[str] = typer.Option(None, help="bearer-token file (JSON)"),
     insecure: bool = typer.Option(False, help="development only: no authentication (loopback only)"),
     upgrade: bool = typer.Option(False, help="upgrade the schema to head before serving"),
-    slam: Optional[bool] = typer.Option(None, "--slam/--no-slam", help="also run the SLAM worker (default: URBANSG_SLAM, on)"),
+    slam: Optional[bool] = typer.Option(None, "--slam/--no-slam",
+                                        help="also run the SLAM worker (default: serve.slam, on)"),
     scenegraph: Optional[bool] = typer.Option(None, "--scenegraph/--no-scenegraph",
-                                              help="also run the scene-graph builder (default: URBANSG_SCENEGRAPH, on)"),
+                                              help="also run the scene-graph builder (default: serve.scenegraph, on)"),
     tls_cert: Optional[str] = typer.Option(None, help="PEM certificate chain (serve TLS)"),
     tls_key: Optional[str] = typer.Option(None, help="PEM private key"),
 ) -> None:
@@ -125,7 +133,7 @@ def serve_cmd(
     from urbansg.core.config import load_settings
 
     settings = load_settings(db=db, listen=listen, tokens_file=tokens_file, insecure=insecure or None,
-                             tls_cert=tls_cert, tls_key=tls_key, slam=slam, scenegraph=scenegraph)
+                             tls_cert=tls_cert, tls_key=tls_key, serve={"slam": slam, "scenegraph": scenegraph})
     run_server(settings, upgrade=upgrade)
 
 

@@ -24,6 +24,7 @@ from urllib.parse import quote
 
 import numpy as np
 
+from urbansg.core.config import load_settings, write_settings
 from urbansg.core.errors import RunFailedError, ValidationError
 from urbansg.procs import free_port, wait_healthy
 
@@ -87,6 +88,7 @@ def run_demo(config: DemoConfig = DemoConfig()) -> dict:
     if sim.n_agents < config.agents:
         raise ValidationError("agents", f"the simulation has {sim.n_agents} agents, {config.agents} requested")
     export_ground_truth(sim, out)
+    write_settings(_settings_with(config.extra_env), out / "config.json")  # what the server and agents read
     upgrade_to_head(db_url)
     agent_ids = [sim.agent_id(i) for i in range(config.agents)]
     tokens = {a: secrets.token_hex(16) for a in agent_ids}
@@ -127,6 +129,17 @@ def run_demo(config: DemoConfig = DemoConfig()) -> dict:
 
 def _interrupt(signum, frame):
     raise KeyboardInterrupt
+
+
+def _settings_with(extra_env: dict):
+    """The configuration the demo's processes run with: this one's environment plus the demo's additions."""
+    saved = dict(os.environ)
+    os.environ.update(extra_env)
+    try:
+        return load_settings()
+    finally:
+        os.environ.clear()
+        os.environ.update(saved)
 
 
 # -- agents ---------------------------------------------------------------------------------------

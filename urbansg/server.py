@@ -76,8 +76,8 @@ class IngestServer:
                                             self.server)
         self.port = _bind(self.server, settings)
         self.supervisor: WorkerSupervisor | None = None  # made by start(): it restarts failed workers
-        self.workers = [make(store, self.stopping) for enabled, make in
-                        ((settings.slam, slam_worker), (settings.scenegraph, scene_graph_builder)) if enabled]
+        self.workers = [make(store, self.stopping, settings) for enabled, make in
+                        ((settings.serve.slam, slam_worker), (settings.serve.scenegraph, scene_graph_builder)) if enabled]
         if self.port == 0:
             raise UrbansgError(f"cannot listen on {settings.listen} (address in use or invalid)")
 

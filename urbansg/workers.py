@@ -16,6 +16,7 @@ import time
 from dataclasses import dataclass
 
 from graph_store.store import Store
+from urbansg.core.config import Settings
 from urbansg.core.errors import UrbansgError
 from urbansg.lifeline import child_env
 
@@ -179,19 +180,20 @@ class WorkerSupervisor:
         watched.restart_at = now + delay
 
 
-def slam_worker(store: Store, stopping: threading.Event) -> HostedWorker:
+def slam_worker(store: Store, stopping: threading.Event, settings: Settings) -> HostedWorker:
+    """The SLAM worker with the server's configuration (a child process reads the same file and environment)."""
     def make_runner(shared_store: Store):
         from slam.worker import SlamWorker
 
-        return SlamWorker(shared_store).run
+        return SlamWorker(shared_store, settings.slam).run
 
     return HostedWorker("slam", store, stopping, ["slam"], make_runner)
 
 
-def scene_graph_builder(store: Store, stopping: threading.Event) -> HostedWorker:
+def scene_graph_builder(store: Store, stopping: threading.Event, settings: Settings) -> HostedWorker:
     def make_runner(shared_store: Store):
         from scenegraph.builder import run_builder_on
 
-        return lambda stop: run_builder_on(shared_store, stop)
+        return lambda stop: run_builder_on(shared_store, stop, config=settings.scenegraph)
 
     return HostedWorker("scenegraph", store, stopping, ["scenegraph"], make_runner)

@@ -29,8 +29,9 @@ def test_the_demo_leaves_its_files(demo_run):
     out, report = demo_run
     for name in ("urbansg.duckdb", "report.json", "server.log", "gt/static_objects.json", "gt/intersections.json",
                  "trajectories/agent0.tum", "trajectories/agent0.gt.tum", "trajectories/agent1.tum",
-                 "trajectories/agent1.gt.tum", "trajectories/pose_graph.g2o"):
+                 "trajectories/agent1.gt.tum", "trajectories/pose_graph.g2o", "config.json"):
         assert (out / name).is_file(), name
+    assert json.loads((out / "config.json").read_text())["slam"]["sc_threshold"] == 0.35  # the configuration it ran
     assert json.loads((out / "report.json").read_text()) == json.loads(json.dumps(report))
     assert report["files"]["map.png"] == "written" and (out / "map.png").stat().st_size > 1000
     assert report["files"]["viewer.html"] == "written" and (out / "viewer.html").is_file()

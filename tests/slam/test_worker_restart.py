@@ -24,7 +24,7 @@ CONFIG = SlamConfig(batch_keyframes=8)
 
 
 def _start(url: str, config_path) -> tuple[subprocess.Popen, queue.Queue]:
-    process = subprocess.Popen([sys.executable, "-m", "urbansg.cli", "slam", "--db", url, "--config", str(config_path)],
+    process = subprocess.Popen([sys.executable, "-m", "urbansg.cli", "--config", str(config_path), "slam", "--db", url],
                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                                env={**os.environ, "PYTHONUNBUFFERED": "1"})
     arrivals: queue.Queue = queue.Queue()
@@ -53,8 +53,8 @@ def test_sigkill_mid_way_and_restart_gives_the_same_graph(sim_keyframes, subset_
     upgrade_to_head(duckdb_url)
     with open_store(duckdb_url) as store:
         write_keyframes(store, records)
-    config_path = tmp_path / "slam.json"
-    config_path.write_text(CONFIG.model_dump_json())
+    config_path = tmp_path / "urbansg.toml"
+    config_path.write_text(f"[slam]\nbatch_keyframes = {CONFIG.batch_keyframes}\n")  # the worker reads its section
 
     for kill_after in (30, 70):  # kill twice: once before and once after the maps joined
         process, arrivals = _start(duckdb_url, config_path)

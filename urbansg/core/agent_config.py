@@ -1,15 +1,13 @@
-"""The agent's one configuration model (pydantic), read from ``URBANSG_AGENT_*`` variables.
-
-Nested sections use ``__``: ``URBANSG_AGENT_ODOMETRY__NUM_THREADS=1``. ``urbansg agent --dump-config``
-prints the effective values. Defaults follow ../shared/REFERENCE.md section 1.
+"""The ``agent`` section of the one configuration (urbansg.core.config): ``[agent.odometry]`` in the file,
+``URBANSG_AGENT__ODOMETRY__NUM_THREADS=1`` in the environment. Defaults follow ../shared/REFERENCE.md section 1;
+why each value is what it is: docs/AGENT.md.
 """
 from __future__ import annotations
 
 import json
 from typing import Literal
 
-from pydantic import BaseModel, Field
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic import BaseModel, ConfigDict, Field
 
 
 class PreprocessConfig(BaseModel):
@@ -92,8 +90,8 @@ class PerceptionConfig(BaseModel):
     remove_dynamic_points: bool = Field(False, description="drop dynamic-object points from keyframe scans")
 
 
-class AgentConfig(BaseSettings):
-    model_config = SettingsConfigDict(env_prefix="URBANSG_AGENT_", env_nested_delimiter="__", extra="ignore")
+class AgentConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
 
     preprocess: PreprocessConfig = PreprocessConfig()
     odometry: OdometryConfig = OdometryConfig()

@@ -1,17 +1,26 @@
-"""One configuration model for every component, read from ``URBANSG_*`` environment variables.
+"""The one configuration of every component: sections serve, ingest, query, store, agent, slam, scenegraph.
 
-Nested sections use ``__`` in the variable name, e.g. ``URBANSG_INGEST__MAX_POINTS=200000``.
-``urbansg config`` prints the effective configuration.
+Read, each overriding the one before: the defaults, a TOML file (``urbansg --config FILE ...`` or
+``URBANSG_CONFIG=FILE``; its tables are the sections, e.g. ``[slam]``, ``[scenegraph.fusion]``), ``URBANSG_*``
+variables (nested sections joined by ``__``: ``URBANSG_SLAM__SC_THRESHOLD=0.3``), then command-line options.
+``urbansg config`` prints the effective configuration, ``urbansg config --defaults`` the defaults; every demo, eval
+and export writes the configuration it ran with next to its results (``config.json``).
 """
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 from pydantic import BaseModel, Field
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic_settings import BaseSettings, SettingsConfigDict, TomlConfigSettingsSource
 
+from urbansg.core.agent_config import AgentConfig
 from urbansg.core.errors import ConfigError
+from urbansg.core.scenegraph_config import SceneGraphConfig
+from urbansg.core.slam_config import SlamConfig
+
+CONFIG_FILE_VARIABLE = "URBANSG_CONFIG"
 
 
 class IngestSettings(BaseModel):
@@ -54,8 +63,15 @@ class StoreSettings(BaseModel):
                                                         "default is 80 % of RAM); spills to its temp directory beyond")
 
 
+class ServeSettings(BaseModel):
+    """What `urbansg serve` hosts besides ingest and queries."""
+
+    slam: bool = Field(True, description="the SLAM worker (a thread on DuckDB, a child process on PostgreSQL)")
+    scenegraph: bool = Field(True, description="the scene-graph builder (a thread on DuckDB, a child process on PostgreSQL)")
+
+
 class Settings(BaseSettings):
-    model_config = SettingsConfigDict(env_prefix="URBANSG_", env_nested_delimiter="__", extra="ignore")
+    model_config = SettingsConfigDict(env_prefix="URBANSG_", env_nested_delimiter="__", extra="forbid")
 
     db: str = Field("duckdb:///urbansg.duckdb", description="store URL: duckdb:///PATH or postgresql://...")
     listen: str = Field("127.0.0.1:50051", description="HOST:PORT the gRPC server binds")
@@ -64,37 +80,76 @@ class Settings(BaseSettings):
     insecure: bool = Field(False, description="development only: no authentication; refused on non-loopback addresses")
     tls_cert: Path | None = Field(None, description="PEM certificate chain: serve TLS instead of plaintext")
     tls_key: Path | None = Field(None, description="PEM private key for tls_cert")
-    slam: bool = Field(True, description="`urbansg serve` also runs the SLAM worker (a thread on DuckDB, a process on PostgreSQL)")
-    scenegraph: bool = Field(True, description="`urbansg serve` also runs the scene-graph builder (thread on DuckDB, process on PostgreSQL)")
     data: Path | None = Field(None, description="folder of the shared real data (KITTI, OSM) for tests and demos")
+    serve: ServeSettings = ServeSettings()
     ingest: IngestSettings = IngestSettings()
     query: QuerySettings = QuerySettings()
     store: StoreSettings = StoreSettings()
+    agent: AgentConfig = AgentConfig()
+    slam: SlamConfig = SlamConfig()
+    scenegraph: SceneGraphConfig = SceneGraphConfig()
+
+    @classmethod
+    def settings_customise_sources(cls, settings_cls, init_settings, env_settings, dotenv_settings,
+                                   file_secret_settings):
+        path = os.environ.get(CONFIG_FILE_VARIABLE) or None
+        return (init_settings, env_settings, TomlConfigSettingsSource(settings_cls, toml_file=path))
+
+
+def _given(values: dict) -> dict:
+    """Overrides without the options nobody gave (None), nested sections included."""
+    out = {}
+    for key, value in values.items():
+        if isinstance(value, dict):
+            value = _given(value)
+        if value is not None and value != {}:
+            out[key] = value
+    return out
 
 
 def load_settings(**overrides) -> Settings:
-    """Settings from the environment, with explicit overrides (e.g. CLI options) on top; a bad value is a
-    ConfigError naming the setting and its URBANSG_* variable."""
+    """The effective settings (defaults < config file < URBANSG_* < ``overrides``, e.g. command-line options;
+    sections as dicts: ``serve={"slam": False}``). A bad value or unreadable file is a ConfigError naming it."""
+    import tomllib
+
     from pydantic import ValidationError
 
-    clean = {k: v for k, v in overrides.items() if v is not None}
+    path = os.environ.get(CONFIG_FILE_VARIABLE)
+    if path and not Path(path).is_file():
+        raise ConfigError(f"no configuration file at {path} ({CONFIG_FILE_VARIABLE} / --config)")
     try:
-        return Settings(**clean)
+        return Settings(**_given(overrides))
     except ValidationError as exc:
         raise ConfigError(_config_problem(exc)) from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"the configuration file {path} is not valid TOML: {exc}") from None
+
+
+def default_settings() -> Settings:
+    """The defaults alone: no file, no environment."""
+    return Settings.model_construct(**{name: f.get_default(call_default_factory=True)
+                                       for name, f in Settings.model_fields.items()})
 
 
 def _config_problem(exc) -> str:
     error = exc.errors()[0]
-    path = ".".join(str(p) for p in error["loc"])
-    variable = "URBANSG_" + "__".join(str(p).upper() for p in error["loc"])
+    loc = [p for p in error["loc"] if not isinstance(p, int)]
+    path = ".".join(str(p) for p in loc)
+    variable = "URBANSG_" + "__".join(str(p).upper() for p in loc)
     more = f" (and {len(exc.errors()) - 1} more)" if len(exc.errors()) > 1 else ""
     return f"bad configuration: {path} ({variable}): {error['msg']}, got {error.get('input')!r}{more}"
 
 
 def dump_settings(settings: Settings) -> str:
-    """The effective configuration as JSON, secrets masked."""
+    """The configuration as JSON (every value, full precision), secrets masked."""
     data = json.loads(settings.model_dump_json())
     if data.get("tokens"):
         data["tokens"] = "***"
     return json.dumps(data, indent=2, sort_keys=True)
+
+
+def write_settings(settings: Settings, path: str | Path) -> Path:
+    """Save the configuration a run used next to its results."""
+    path = Path(path)
+    path.write_text(dump_settings(settings) + "\n")
+    return path

@@ -15,6 +15,7 @@ from datetime import date, datetime, time
 from decimal import Decimal
 
 from urbansg.core.errors import UsageError
+from urbansg.core.records import NodeVersion
 
 FORMATS = ("table", "csv", "json", "parquet")
 TEXT_FORMATS = ("table", "csv", "json")
@@ -49,6 +50,37 @@ class QueryResult:
     columns: tuple[str, ...]
     rows: tuple[tuple, ...]
     truncated: bool  # more rows existed than the limit
+
+
+@dataclass(frozen=True)
+class NodeQuery:
+    """All given filters combine (AND). Distances are 2D (x, y) metres in the world frame."""
+    box: tuple[float, float, float, float] | None = None  # min_x, min_y, max_x, max_y
+    near: tuple[float, float] | None = None
+    radius: float | None = None  # within this distance of ``near``
+    k: int | None = None  # the k nearest to ``near``
+    near_node: int | None = None  # on or near this road / intersection (any node) ...
+    node_distance: float = 0.0  # ... within this distance of it
+    layer: str | None = None
+    label: str | None = None  # exact label
+    text: str | None = None  # open-vocabulary text ...
+    min_score: float = 0.5  # ... matching labels with cosine similarity >= this
+    revision: int | None = None  # as of this graph revision
+    at_time: float | None = None  # as of the newest revision created at or before this time (Unix s)
+    limit: int = 1000
+
+
+@dataclass(frozen=True)
+class NodeMatch:
+    node: NodeVersion
+    distance: float | None  # to ``near``, else to ``near_node``; None without either
+    text_score: float | None  # cosine similarity of the label to ``text``
+
+
+@dataclass(frozen=True)
+class FindResult:
+    revision: int  # the graph revision the answer is as of
+    matches: tuple[NodeMatch, ...]
 
 
 def is_stamp_column(name: str) -> bool:

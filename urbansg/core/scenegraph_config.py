@@ -1,13 +1,21 @@
-"""Every parameter of the scene-graph algorithms, with the CURB-OSG release values as defaults."""
+"""The ``scenegraph`` section of the one configuration (urbansg.core.config): every parameter of the scene-graph
+algorithms, with the CURB-OSG release values as defaults (``[scenegraph.fusion]`` in the file,
+``URBANSG_SCENEGRAPH__FUSION__MIN_KEYFRAMES=3`` in the environment). Frozen dataclasses: the algorithms hash them."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+
+from pydantic import ConfigDict
+
+_STRICT = ConfigDict(extra="forbid")  # a misspelt key in the file is an error, not ignored
 
 PAPER_STATIC_CLASSES = ("tree", "traffic sign", "traffic light")
 
 
 @dataclass(frozen=True)
 class RoadParams:
+    __pydantic_config__ = _STRICT
+
     resample_m: float = 2.0  # trajectories are resampled by arc length first: stops and frame rate do not matter
     disfluency_radius_m: float = 25.0  # path section around each pose (paper: 25 m)
     smoothing_window: int = 6  # moving average over this many resampled poses (paper: 6)
@@ -28,6 +36,8 @@ class RoadParams:
 
 @dataclass(frozen=True)
 class FusionParams:
+    __pydantic_config__ = _STRICT
+
     classes: tuple[str, ...] = PAPER_STATIC_CLASSES  # canonical classes that become static objects
     overlap_threshold: float = 0.01  # overlap volume / smaller box volume (paper: 0.01)
     grid_cell_m: float = 8.0  # spatial hash cell for overlap candidates (about a large tree crown)
@@ -69,6 +79,8 @@ class FusionParams:
 
 @dataclass(frozen=True)
 class TrackParams:
+    __pydantic_config__ = _STRICT
+
     jump_m: float = 30.0  # a jump of at least this between consecutive observations starts a new track (paper: 30 m)
     parked_motion_m: float = 8.0  # motion extent below this = parked (paper: 8 m)
     motion_trim_fraction: float = 0.2  # positions farthest from the median left out of the motion extent
@@ -79,6 +91,8 @@ class TrackParams:
 
 @dataclass(frozen=True)
 class EvalParams:
+    __pydantic_config__ = _STRICT
+
     intersection_match_m: float = 50.0  # paper: nearest reference < 50 m
     intersections_one_to_one: bool = False  # paper protocol: nearest reference, not one-to-one
     object_match_m: float = 2.0  # static objects: same class and ground-plane centre distance below this
@@ -86,6 +100,8 @@ class EvalParams:
 
 @dataclass(frozen=True)
 class BuilderParams:
+    __pydantic_config__ = _STRICT
+
     move_threshold_m: float = 0.05  # a keyframe whose pose moves less (translation) keeps its applied pose
     move_threshold_rad: float = 0.002  # ... and less in rotation (0.002 rad = 6 cm at 30 m range)
     observation_batch: int = 50_000  # observations read per graph revision
@@ -95,6 +111,8 @@ class BuilderParams:
 
 @dataclass(frozen=True)
 class SceneGraphConfig:
+    __pydantic_config__ = _STRICT
+
     roads: RoadParams = field(default_factory=RoadParams)
     fusion: FusionParams = field(default_factory=FusionParams)
     tracks: TrackParams = field(default_factory=TrackParams)

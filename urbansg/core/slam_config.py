@@ -1,6 +1,5 @@
-"""The SLAM worker's one configuration model (defaults from ../shared/REFERENCE.md, tuned in docs/SLAM.md).
-
-A pydantic model so it can be nested in ``urbansg.core.config.Settings`` (``URBANSG_SLAM__...``) later.
+"""The ``slam`` section of the one configuration (urbansg.core.config): ``[slam]`` in the file,
+``URBANSG_SLAM__SC_THRESHOLD=0.3`` in the environment. Defaults from ../shared/REFERENCE.md, tuned in docs/SLAM.md.
 """
 from __future__ import annotations
 

@@ -51,6 +51,8 @@ def register(app: typer.Typer) -> None:
             spec = next(iter(recordings.values())).spec
             frames = int(parse_spec(spec).options.get("frames", frames))
             agents = len(next(iter(recordings.values())).agents)
+        from urbansg.core.config import load_settings, write_settings
+
         folder = Path(out)
         folder.mkdir(parents=True, exist_ok=True)
         console = Console(stderr=True)
@@ -72,5 +74,6 @@ def register(app: typer.Typer) -> None:
         text = tables(grid)
         (folder / "tables.md").write_text(text)
         (folder / "grid.json").write_text(json.dumps(to_json(grid), indent=1))
+        write_settings(load_settings(), folder / "config.json")
         typer.echo(text)
         typer.echo(f"{len(grid.results)} replays in {grid.wall_s:.0f} s; written {folder / 'tables.md'}, {folder / 'grid.json'}")

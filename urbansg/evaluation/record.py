@@ -94,7 +94,7 @@ class RecordingSink:
 
 def record(spec: str, n_agents: int, frames: int, settings=(False, True), progress=None) -> dict[bool, Recording]:
     """Record every agent of ``spec`` once per setting (remove_dynamic_points); ``progress(agent, frame)``."""
-    from urbansg.core.agent_config import AgentConfig
+    from urbansg.core.config import load_settings
     from agent.detectors.sim import SimulatedDetector
     from agent.pipeline import AgentPipeline
     from agent.runner import frames_from
@@ -110,7 +110,7 @@ def record(spec: str, n_agents: int, frames: int, settings=(False, True), progre
         agent_id = f"agent{i}"
         lanes = []
         for s in settings:
-            base = AgentConfig()
+            base = load_settings().agent
             config = base.model_copy(update={"perception": base.perception.model_copy(update={"remove_dynamic_points": s})})
             rec = AgentRecording(agent_id, i)
             out[s].agents[agent_id] = rec

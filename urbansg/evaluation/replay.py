@@ -43,20 +43,21 @@ def replay(recording: Recording, agents: list[str], store_url: str | None = None
     from ingest.validate import keyframe_record, observation_batch_record
     from scenegraph.builder import SceneGraphBuilder
     from slam.worker import SlamWorker
-    from urbansg.core.config import IngestSettings
+    from urbansg.core.config import load_settings
 
     if store_url is None:
         folder = Path(tempfile.mkdtemp(prefix="urbansg-replay-", dir=workdir))
         store_url = f"duckdb:///{folder / 'replay.duckdb'}"
     upgrade_to_head(store_url)
-    limits = IngestSettings()
+    settings = load_settings()  # the one configuration: ingest limits, SLAM and scene-graph parameters
+    limits = settings.ingest
     t0 = time.perf_counter()
     slam_s = builder_s = 0.0
     n_keyframes = 0
     with open_store(store_url) as store:
         for agent in agents:
             store.register_agent(agent, "replayed simulated agent")
-        worker, builder = SlamWorker(store), SceneGraphBuilder(store)
+        worker, builder = SlamWorker(store, settings.slam), SceneGraphBuilder(store, settings.scenegraph)
         pending, in_chunk = [], 0
 
         def catch_up():
