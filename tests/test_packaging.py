@@ -76,3 +76,27 @@ def test_the_installed_wheel_runs_away_from_the_checkout(wheel, tmp_path):
     helped = subprocess.run([sys.executable, "-m", "urbansg.cli", "serve", "--help"], cwd=tmp_path, env=env,
                             capture_output=True, text=True)
     assert helped.returncode == 0 and "--listen" in helped.stdout, helped.stderr[-500:]
+    version = subprocess.run([sys.executable, "-m", "urbansg.cli", "--version"], cwd=tmp_path, env=env,
+                             capture_output=True, text=True)
+    assert version.stdout.strip() == "urbansg 0.1.0", version.stderr[-500:]
+    code = "import sys, ingest.client, agent.streaming; print(sorted(m for m in ('sqlalchemy', 'duckdb', 'psycopg', 'graph_store.store') if m in sys.modules))"
+    loaded = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True)
+    assert loaded.stdout.strip() == "[]", loaded.stderr[-500:]  # the vehicle's client loads no store
+
+
+def test_the_installed_wheel_serves_and_answers_health(wheel, tmp_path):
+    from urbansg.procs import free_port, wait_healthy
+
+    target = tmp_path / "site"
+    subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target", str(target), str(wheel)],
+                   check=True, capture_output=True, text=True)
+    address = f"127.0.0.1:{free_port()}"
+    server = subprocess.Popen([sys.executable, "-m", "urbansg.cli", "serve", "--db", f"duckdb:///{tmp_path / 's.duckdb'}",
+                               "--listen", address, "--insecure", "--upgrade", "--no-slam", "--no-scenegraph"],
+                              cwd=tmp_path, env={**os.environ, "PYTHONPATH": str(target)},
+                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        wait_healthy(address, server, timeout_s=60)  # migrations and stubs come from the wheel
+    finally:
+        server.terminate()
+        server.wait(30)

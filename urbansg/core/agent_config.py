@@ -26,11 +26,11 @@ class OdometryConfig(BaseModel):
     registration_type: Literal["GICP", "VGICP"] = Field("GICP", description="keyframe target: GICP (paper) or VGICP")
     local_map_horizon: int = Field(30, description="local map: voxels not refreshed by the last this-many scans are dropped")
     vgicp_voxel_m: float = Field(1.0, description="VGICP voxel size")
-    voxel_size_m: float = Field(0.5, description="registration grid: the preprocessed voxels are averaged again on this coarser grid before covariances and GICP (0: register the preprocessing grid itself, the previous pipeline). Fragile: 0.5 m diverged on one simulated Oxford route where 0.3 m tracked (1.0 %), and 0.3 m diverged on the procedural demo route where 0.5 m tracks")
-    num_neighbors: int = Field(14, description="neighbours for covariance estimation on the registration grid: 20 on the 0.5 m grid spans ~2 m and rounds off walls and corners (1 km Oxford route: 2.6 deg heading error, 1.84 % drift; 14: 0.85 %); on the 0.2 m grid 10 sees one LiDAR ring on the ground (line-like covariances that pull towards zero motion), so use 20 there")
+    voxel_size_m: float = Field(0.5, description="registration grid: the preprocessed voxels are averaged again on this coarser grid before covariances and GICP (0: register the preprocessing grid itself)")
+    num_neighbors: int = Field(14, description="neighbours for covariance estimation on the registration grid (use 20 on a 0.2 m grid)")
     max_correspondence_m: float = Field(1.0, description="GICP correspondence gate")
     max_iterations: int = Field(30, description="GICP iterations")
-    num_threads: int = Field(1, description="small_gicp threads (1: perception runs on the other core; 2 threads cost ~1.5x the CPU for the same work on this shared 2-core machine)")
+    num_threads: int = Field(1, description="small_gicp threads (1: perception runs on the other core)")
     # target refresh (REFERENCE odometry keyframes: 4 m / 0.15 rad / 3 s); 0/0/0 is pure scan-to-scan
     target_distance_m: float = Field(4.0, description="replace the registration target after this much travel")
     target_angle_rad: float = Field(0.15, description="... or this much rotation")
@@ -44,7 +44,7 @@ class OdometryConfig(BaseModel):
     lost_inlier_fraction: float = Field(0.7, description="an inlier ratio below this fraction of the recent median means the registration lost track: retry wide")
     wide_voxel_m: float = Field(1.0, description="wide retry: register on this coarse grid first ...")
     wide_correspondence_m: float = Field(3.0, description="... with this correspondence gate, then refine on the registration grid (0: no retry)")
-    degenerate_eigenvalue: float = Field(10.0, description="Hessian eigen-directions weaker than this per inlier keep the constant-velocity prediction (0: off); measured on the 0.5 m grid: simulated street canyon 0.9-2.6, simulated streets 30-80, KITTI 07 20-36, KITTI 09 8-10 (its last frames keep the prediction along x: 4.2 cm last-frame error instead of 3.5)")
+    degenerate_eigenvalue: float = Field(10.0, description="Hessian eigen-directions weaker than this per inlier keep the constant-velocity prediction (0: off)")
 
 
 class KeyframeConfig(BaseModel):
