@@ -24,6 +24,8 @@ def register(app: typer.Typer) -> None:
         dry_run: bool = typer.Option(False, help="run the pipeline without a server and print the summary"),
         dump_config: bool = typer.Option(False, help="print the effective agent section of the configuration and exit"),
         progress: bool = typer.Option(True, help="progress bar on stderr"),
+        status_file: Optional[str] = typer.Option(None, help="keep this JSON file up to date with the run's progress "
+                                                             "(frames, keyframes; for programs)"),
     ) -> None:
         """Odometry, keyframes and open-vocabulary perception on each frame, streamed to --server."""
         from urbansg.core.agent_config import dump_config as dump
@@ -38,7 +40,8 @@ def register(app: typer.Typer) -> None:
             from urbansg.sources.spec import open_dataset
 
             det = make_detector(detector or default_detector_kind(dataset), onnx_model, onnx_prompts)
-            summary = run(open_dataset(dataset, agent=agent_index), config, det, None, start_at, max_frames, progress)
+            summary = run(open_dataset(dataset, agent=agent_index), config, det, None, start_at, max_frames, progress,
+                          status_file=status_file)
             typer.echo(_summary_line(agent_id, summary))
             return
         if not server:
@@ -47,7 +50,7 @@ def register(app: typer.Typer) -> None:
 
         report = stream_agent(server, agent_id, token or os.environ.get("URBANSG_AGENT_TOKEN"), dataset,
                               agent_index, config, detector, start_at, max_frames, time_offset, progress,
-                              onnx_model, onnx_prompts)
+                              onnx_model, onnx_prompts, status_file=status_file)
         stats = report.client
         typer.echo(_summary_line(agent_id, report.summary) + f"; acked {stats.acked}, rejected {len(stats.rejected)}, "
                    f"reconnects {stats.reconnects}; time offset {report.time_offset_s:.1f} s; T_world_odom "

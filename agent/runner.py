@@ -11,6 +11,7 @@ import numpy as np
 from urbansg.core.agent_config import AgentConfig
 from agent.detectors.base import Detector, DetectorError
 from agent.pipeline import AgentPipeline, FrameResult
+from agent.progress import RunProgress
 from agent.sink import Sink
 from urbansg.sources.base import Frame, FrameSource
 
@@ -65,15 +66,12 @@ def frames_from(source: FrameSource, start_at: int = 0, max_frames: int | None =
 
 def run(source: FrameSource, config: AgentConfig | None = None, detector: Detector | None = None,
         sink: Sink | None = None, start_at: int = 0, max_frames: int | None = None, progress: bool = False,
-        on_frame: Callable[[FrameResult], None] | None = None) -> RunSummary:
+        on_frame: Callable[[FrameResult], None] | None = None, status_file: str | None = None) -> RunSummary:
+    """``progress``: a bar on stderr; ``status_file``: the same figures as JSON for a program to read."""
     pipeline = AgentPipeline(config, detector, sink)
     summary = RunSummary()
     total = max(0, (len(source) if max_frames is None else min(len(source), start_at + max_frames)) - start_at)
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=total, unit="frame", desc=getattr(source, "name", "agent"))
+    shown = RunProgress(total, getattr(source, "name", "agent"), progress, status_file)
     started = time.perf_counter()
     try:
         for frame in frames_from(source, start_at, max_frames):
@@ -81,15 +79,11 @@ def run(source: FrameSource, config: AgentConfig | None = None, detector: Detect
             summary.add(result)
             if on_frame is not None:
                 on_frame(result)
-            if bar is not None:
-                bar.update()
-                bar.set_postfix(kf=summary.keyframes, fail=summary.odometry_failures, static=summary.static_observations,
-                                dyn=summary.dynamic_observations, refresh=False)
+            shown.update(summary)
     finally:
         summary.wall_s = time.perf_counter() - started
         pipeline.close()
-        if bar is not None:
-            bar.close()
+        shown.close(summary)
     return summary
 
 

@@ -29,7 +29,7 @@ def stream_agent(address: str, agent_id: str, token: str | None, dataset: str, a
                  config: AgentConfig | None = None, detector: str | None = None, start_at: int = 0,
                  max_frames: int | None = None, time_offset_s: float | None = None, progress: bool = False,
                  onnx_model: str | None = None, onnx_prompts: str | None = None,
-                 flush_timeout_s: float = 120.0) -> StreamReport:
+                 flush_timeout_s: float = 120.0, status_file: str | None = None) -> StreamReport:
     config = config or AgentConfig()
     source = open_dataset(dataset, agent=agent_index)
     det = make_detector(detector or default_detector_kind(dataset), onnx_model, onnx_prompts)
@@ -41,7 +41,7 @@ def stream_agent(address: str, agent_id: str, token: str | None, dataset: str, a
         sink = _OffsetOnFirstFrame(client, offset, n * NOMINAL_FRAME_PERIOD_S, config.projection.max_object_points,
                                    registered.limits.max_observations or 1000)
         try:
-            summary = run(source, config, det, sink, start_at, max_frames, progress)
+            summary = run(source, config, det, sink, start_at, max_frames, progress, status_file=status_file)
             flushed = client.flush(flush_timeout_s)
         finally:
             follower.close()

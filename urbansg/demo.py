@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import secrets
 import shutil
 import signal
@@ -143,8 +142,6 @@ def _settings_with(extra_env: dict):
 
 
 # -- agents ---------------------------------------------------------------------------------------
-_KF = re.compile(r"kf=(\d+)")
-_FRAMES = re.compile(r"\|\s*(\d+)/(\d+)")
 
 
 def _run_agents(config: DemoConfig, spec: str, address: str, tokens: dict, time_offset: float, out: Path,
@@ -162,14 +159,15 @@ def _run_agents(config: DemoConfig, spec: str, address: str, tokens: dict, time_
             if proc.poll() is None:
                 proc.terminate()
                 proc.wait(30)
+    from agent.progress import read_status
+
     counts, failures = {}, []
     for agent, (proc, stdout, stderr) in procs.items():
-        text = stdout.read_text()
-        match = re.search(r"(\d+) keyframes", text)
-        if proc.returncode != 0 or match is None:
-            failures.append(f"{agent} exited {proc.returncode}: {(text + stderr.read_text())[-600:]}")
+        status = read_status(out / f"{agent}.status.json")
+        if proc.returncode != 0 or not (status or {}).get("done"):
+            failures.append(f"{agent} exited {proc.returncode}: {(stdout.read_text() + stderr.read_text())[-600:]}")
         else:
-            counts[agent] = int(match.group(1))
+            counts[agent] = int(status["keyframes"])
     if failures:
         raise RunFailedError("agents failed:\n" + "\n".join(failures))
     return counts
@@ -180,15 +178,16 @@ def _drive(config, spec, address, tokens, time_offset, out, progress, procs, pen
         while pending or any(p.poll() is None for p, _, _ in procs.values()):
             if pending and time.monotonic() - t0 >= pending[0][0] * config.launch_stagger_s:
                 i, (agent, token) = pending.pop(0)
-                stdout, stderr = out / f"{agent}.out", out / f"{agent}.progress"
+                stdout, stderr = out / f"{agent}.out", out / f"{agent}.log"
                 procs[agent] = (subprocess.Popen(
                     [sys.executable, "-m", "urbansg.cli", "agent", "--server", address, "--agent-id", agent,
-                     "--agent-index", str(i), "--dataset", spec, "--time-offset", repr(time_offset)],
+                     "--agent-index", str(i), "--dataset", spec, "--time-offset", repr(time_offset), "--no-progress",
+                     "--status-file", str(out / f"{agent}.status.json")],
                     env={**os.environ, **config.extra_env, "URBANSG_AGENT_TOKEN": token},
                     stdout=open(stdout, "w"), stderr=open(stderr, "w")), stdout, stderr)
-            live.update(_progress_table(procs, tokens, config.frames, progress.read(), time.monotonic() - t0))
+            live.update(_progress_table(procs, tokens, config.frames, progress.read(), out, time.monotonic() - t0))
             time.sleep(0.5)
-        live.update(_progress_table(procs, tokens, config.frames, progress.read(), time.monotonic() - t0))
+        live.update(_progress_table(procs, tokens, config.frames, progress.read(), out, time.monotonic() - t0))
 
 
 class ServerProgress:
@@ -208,13 +207,14 @@ class ServerProgress:
         "builder_obs": "SELECT coalesce(max(last_obs_id), 0) FROM scene_builder_progress",
     }
     SQL = "SELECT " + ", ".join(f"({query}) AS {name}" for name, query in COLUMNS.items())
+    STORED = "SELECT agent_id, count(*) FROM keyframes GROUP BY agent_id"  # keyframes stored, per agent
 
     def __init__(self, address: str, token: str, every_s: float = 2.0):
         from api.client import QueryClient
 
         self.client = QueryClient(address, token, timeout_s=10.0)
         self.every_s = every_s
-        self._last: dict = dict.fromkeys(self.COLUMNS, 0)
+        self._last: dict = {**dict.fromkeys(self.COLUMNS, 0), "stored": {}}
         self._read_at = -1e9
 
     def read(self, fresh: bool = False) -> dict | None:
@@ -223,7 +223,9 @@ class ServerProgress:
             self._read_at = time.monotonic()
             try:
                 result = self.client.sql(self.SQL, max_rows=1, timeout_s=5.0)
-                self._last = {c: int(v) for c, v in zip(result.columns, result.rows[0])}
+                stored = self.client.sql(self.STORED, max_rows=10_000, timeout_s=5.0)
+                self._last = {**{c: int(v) for c, v in zip(result.columns, result.rows[0])},
+                              "stored": {agent: int(n) for agent, n in stored.rows}}
             except Exception:  # noqa: BLE001 - the next read tries again
                 if fresh:
                     return None
@@ -237,21 +239,23 @@ class ServerProgress:
         return p is not None and p["builder_revision"] >= p["revision"] and p["builder_obs"] >= p["last_obs"]
 
 
-def _progress_table(procs, tokens, frames: int, s: dict, elapsed: float):
+def _progress_table(procs, tokens, frames: int, s: dict, out: Path, elapsed: float):
+    """Frames from each agent's status file, keyframes stored from the server's store (never from log lines)."""
     from rich.table import Table
 
+    from agent.progress import read_status
+
     table = Table(title=f"urbansg demo - {elapsed:.0f} s", title_justify="left")
-    for column in ("agent", "frames", "keyframes", "state"):
+    for column in ("agent", "frames", "keyframes stored", "state"):
         table.add_column(column, justify="right" if column != "agent" else "left")
     for agent in tokens:
         if agent not in procs:
             table.add_row(agent, "-", "-", "waiting to start")
             continue
-        proc, _, stderr = procs[agent]
-        text = stderr.read_text(errors="replace")[-4000:] if stderr.exists() else ""
-        kf, fr = _KF.findall(text), _FRAMES.findall(text)
+        proc = procs[agent][0]
+        status = read_status(out / f"{agent}.status.json") or {}
         state = "driving" if proc.poll() is None else ("done" if proc.returncode == 0 else f"exit {proc.returncode}")
-        table.add_row(agent, f"{fr[-1][0] if fr else 0}/{frames}", kf[-1] if kf else "0", state)
+        table.add_row(agent, f"{status.get('frames', 0)}/{frames}", str(s["stored"].get(agent, 0)), state)
     table.caption = (f"server: {s['placed']} keyframes placed, pose-graph revision {s['revision']}, "
                      f"{s['loops']} loop closures; scene graph: {s['created']} nodes created, "
                      f"{s['merges']} merges, {s['splits']} splits")

@@ -20,7 +20,8 @@ def register(app: typer.Typer) -> None:
         height: int = typer.Option(360, help="camera height in pixels"),
     ) -> None:
         """Simulate agents driving the world: scans, masks, detections and ground truth to --out."""
-        from tqdm import tqdm
+        from rich.console import Console
+        from rich.progress import Progress
 
         from urbansg.sources.spec import build_simulation
         from urbansg.sources.sim.output import write_run
@@ -29,7 +30,8 @@ def register(app: typer.Typer) -> None:
         if seed is not None:
             opts["seed"] = seed
         sim = build_simulation(dataset, trajectories=tuple(trajectory or ()), **opts)
-        with tqdm(total=sim.n_agents * sim.config.frames, unit="frame", desc="simulating") as bar:
-            summary = write_run(sim, out, progress=bar.update)
+        with Progress(console=Console(stderr=True)) as bars:
+            task = bars.add_task("simulating", total=sim.n_agents * sim.config.frames)
+            summary = write_run(sim, out, progress=lambda n=1: bars.advance(task, n))
         typer.echo(f"{summary.out}: {summary.agents} agents, {summary.frames} frames, {summary.points} points, "
                    f"{summary.detections} detections; top-down view in {summary.out / 'world.png'}")
