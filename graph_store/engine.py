@@ -46,6 +46,14 @@ def duckdb_path(url: str) -> str | None:
     return None if database in (None, "", ":memory:") else database
 
 
+def describe_url(url: str) -> str:
+    """A store named without credentials: ``duckdb FILE`` or ``postgresql HOST:PORT/DB``."""
+    parsed = make_url(normalise_url(url))
+    if parsed.drivername.startswith("duckdb"):
+        return f"duckdb {Path(parsed.database or ':memory:').name}"
+    return f"postgresql {parsed.host or ''}:{parsed.port or 5432}/{parsed.database or ''}"
+
+
 def create_store_engine(url: str, *, read_only: bool = False) -> sa.Engine:
     url = normalise_url(url)
     if url.startswith("duckdb"):

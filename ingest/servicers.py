@@ -19,7 +19,8 @@ from graph_store.store import Store
 from ingest import validate
 from ingest.auth import Authenticator, Principal
 from ingest.wire import limits_message, pose_revision_message
-from ingest.writer import IngestWriter, refused_for_its_data, store_refusal
+from graph_store.driver_errors import refused_for_its_data, store_refusal
+from ingest.writer import IngestWriter
 from urbansg.core.config import IngestSettings
 from urbansg.core.errors import OverloadedError, UrbansgError, ValidationError
 from urbansg.v1 import ingest_pb2, ingest_pb2_grpc, transforms_pb2, transforms_pb2_grpc

@@ -10,10 +10,9 @@ from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
-import sqlalchemy as sa
 
 from urbansg.sources.tum import write_tum
-from graph_store import slam_tables
+from graph_store import report_reads, slam_tables
 from urbansg.core.slam_config import SlamConfig
 from urbansg.core.geometry import tq_from_matrix
 
@@ -34,9 +33,7 @@ def export_trajectories(store, out_dir: str | Path, config: SlamConfig = SlamCon
     out.mkdir(parents=True, exist_ok=True)
     poses = slam_tables.latest_keyframe_poses(store)
     nodes = slam_tables.consumed_keyframes(store)
-    with store.read() as conn:
-        rows = conn.execute(sa.text("SELECT agent_id, seq, stamp FROM keyframes")).all()
-    stamps = {(r.agent_id, int(r.seq)): float(r.stamp) for r in rows}
+    stamps = report_reads.keyframe_stamps(store)
     odom = {(k.agent_id, k.seq): k.T_odom_keyframe for k in _all_keyframes(store)}
     written: dict[str, Path] = {}
     per_agent = defaultdict(list)

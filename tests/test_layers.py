@@ -19,8 +19,7 @@ ALGORITHMS = ["urbansg.lidar.registration", "urbansg.lidar.degeneracy", "scenegr
               "slam.verification", "slam.posegraph", "slam.engine", "agent.odometry", "agent.projection",
               "agent.tracking", "agent.pipeline", "urbansg.sources.sim.run"]
 HEAVY = ("grpc", "sqlalchemy", "duckdb", "psycopg", "alembic", "graph_store.store", "ingest", "api")
-SQL_OUTSIDE_THE_STORE = {"urbansg/evaluation/grid.py", "urbansg/evaluation/report.py", "ingest/writer.py",
-                         "slam/export.py", "urbansg/demo.py", "urbansg/viz/render.py", "urbansg/viz/viewer.py"}
+SQL_OUTSIDE_THE_STORE: set[str] = set()  # issue 15 paid the last debts: SQL lives in graph_store/ alone
 
 
 def _imports(path: Path) -> set[str]:

@@ -317,8 +317,7 @@ def _finish_builder(store) -> int:
 
 def _evaluate(db_url: str, sim, agent_ids, time_offset: float, out: Path, config: DemoConfig, settled: dict,
               stream_s: float, spec: str) -> dict:
-    import sqlalchemy as sa
-
+    from graph_store import report_reads
     from urbansg.sources.tum import write_tum
     from urbansg.evaluation.groundtruth import build_ground_truth
     from urbansg.evaluation.report import align_per_map, compute_report, read_inputs
@@ -330,9 +329,7 @@ def _evaluate(db_url: str, sim, agent_ids, time_offset: float, out: Path, config
             builder_steps: int | str = _finish_builder(store)
         except Exception as exc:  # noqa: BLE001 - score what the store holds, and say the builder failed
             builder_steps = f"builder failed: {type(exc).__name__}: {exc}"[:400]
-        with store.read() as conn:
-            rows = conn.execute(sa.text("SELECT agent_id, seq, stamp FROM keyframes")).all()
-        stamps = {(r.agent_id, int(r.seq)): float(r.stamp) - time_offset for r in rows}
+        stamps = {k: t - time_offset for k, t in report_reads.keyframe_stamps(store).items()}
         gt = build_ground_truth(sim, stamps, {a: i for i, a in enumerate(agent_ids)})
         inputs = read_inputs(store)
         n = len(stamps)

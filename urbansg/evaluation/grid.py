@@ -43,8 +43,7 @@ class GridResult:
 
 
 def evaluate_combination(recording, sim, agents: list[str], frames: int, workdir=None) -> CombinationResult:
-    import sqlalchemy as sa
-
+    from graph_store import report_reads
     from urbansg.evaluation.groundtruth import build_ground_truth
     from urbansg.evaluation.replay import replay
     from urbansg.evaluation.report import compute_report, judge_events, read_inputs
@@ -52,16 +51,12 @@ def evaluate_combination(recording, sim, agents: list[str], frames: int, workdir
 
     result = replay(recording, agents, workdir=workdir)
     with open_store(result.store_url) as store:
-        with store.read() as conn:
-            kf = conn.execute(sa.text("SELECT agent_id, seq, stamp FROM keyframes")).all()
-            obs = conn.execute(sa.text("SELECT obs_id, agent_id, keyframe_seq, batch, idx FROM observations "
-                                       "WHERE kind = 'static'")).all()
-        stamps = {(r.agent_id, int(r.seq)): float(r.stamp) - recording.time_offset_s for r in kf}
+        stamps = {k: t - recording.time_offset_s for k, t in report_reads.keyframe_stamps(store).items()}
         seen = {a: {v for v in recording.agents[a].static_instance.values() if v is not None} for a in agents}
         gt = build_ground_truth(sim, stamps, {a: recording.agents[a].agent_index for a in agents}, seen,
                                 {a: frames for a in agents})
-        instance_of = {int(r.obs_id): recording.agents[r.agent_id].static_instance.get(
-            (int(r.keyframe_seq), int(r.batch), int(r.idx))) for r in obs}
+        instance_of = {obs_id: recording.agents[agent].static_instance.get((seq, batch, idx))
+                       for obs_id, (agent, seq, batch, idx) in report_reads.static_observation_keys(store).items()}
         report = compute_report(read_inputs(store), gt, {"wall_s": result.wall_s, "slam_s": result.slam_s,
                                                          "builder_s": result.builder_s})
         judged = judge_events(store, instance_of)

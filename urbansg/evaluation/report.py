@@ -181,9 +181,7 @@ def _track_dict(s: TrackScores | None, unscored: int, r) -> dict:
 
 # -- reading the store ---------------------------------------------------------------------------
 def read_inputs(store) -> ReportInputs:
-    import sqlalchemy as sa
-
-    from graph_store import slam_tables
+    from graph_store import report_reads, slam_tables
     from scenegraph.labels import canonical_label
 
     poses = slam_tables.latest_keyframe_poses(store)
@@ -191,12 +189,7 @@ def read_inputs(store) -> ReportInputs:
     map_of = {a.agent_id: a.map_id for a in latest.agents} if latest else {}
     edges = tuple(LoopEdge((e.target_agent, e.target_seq), (e.source_agent, e.source_seq), e.T_target_source)
                   for e in slam_tables.loop_edges(store))
-    with store.read() as conn:
-        agents_of = {}
-        for row in conn.execute(sa.text(
-                "SELECT DISTINCT m.node_id, o.agent_id FROM graph_node_observations m JOIN observations o "
-                "ON o.obs_id = m.obs_id WHERE m.valid_to IS NULL")).all():
-            agents_of.setdefault(int(row.node_id), set()).add(row.agent_id)
+    agents_of = report_reads.agents_of_nodes(store)
     static = []
     for n in store.nodes_as_of(layer="static"):
         canonical = canonical_label(n.label)
@@ -209,20 +202,9 @@ def read_inputs(store) -> ReportInputs:
     crossing_agents = tuple(frozenset(n.attributes.get("agents") or ()) for n in road if n.kind == "intersection")
     dynamic = store.nodes_as_of(layer="dynamic")
     tracks = tuple(bool(n.attributes.get("parked")) for n in dynamic)
-    with store.read() as conn:
-        kf_stamps = {(r.agent_id, int(r.seq)): float(r.stamp)
-                     for r in conn.execute(sa.text("SELECT agent_id, seq, stamp FROM keyframes")).all()}
-        members = conn.execute(sa.text(
-            "SELECT m.node_id, o.agent_id, o.keyframe_seq, o.obs_stamp, o.x, o.y, o.z FROM graph_node_observations m "
-            "JOIN observations o ON o.obs_id = m.obs_id JOIN graph_nodes g ON g.node_id = m.node_id "
-            "WHERE m.valid_to IS NULL AND g.layer = 'dynamic' ORDER BY m.node_id, o.obs_id")).all()
-    dynamic_tracks = _track_nodes(dynamic, members, poses, kf_stamps)
-    with store.read() as conn:  # the map layer's keyframe nodes follow every pose change: not scene events
-        rows = conn.execute(sa.text(
-            "SELECT e.kind, count(DISTINCT e.event_id) AS n FROM graph_events e JOIN graph_event_nodes en "
-            "ON en.event_id = e.event_id JOIN graph_nodes g ON g.node_id = en.node_id WHERE g.layer <> 'map' "
-            "GROUP BY e.kind")).all()
-    events = {r.kind: int(r.n) for r in rows}
+    kf_stamps = report_reads.keyframe_stamps(store)
+    dynamic_tracks = _track_nodes(dynamic, report_reads.dynamic_members(store), poses, kf_stamps)
+    events = report_reads.scene_event_counts(store)  # the map layer's keyframe nodes follow every pose change
     return ReportInputs(poses, map_of, edges, tuple(static), crossings, tracks, events, crossing_agents,
                         dynamic_tracks, kf_stamps)
 

@@ -360,22 +360,10 @@ def save(fig, out_png) -> pathlib.Path:
 def annotations_of(store, scene: SceneData, as_of: int | None = None) -> Annotations:
     """Map membership of the agents (the pose revision the scene was drawn from), the merges and splits up to
     the drawn revision, and which agents each node came from."""
-    import sqlalchemy as sa
+    from graph_store import report_reads
 
-    map_of: dict[str, str] = {}
-    with store.read() as conn:
-        if scene.pose_revision is not None:
-            rows = conn.execute(sa.text("SELECT agent_id, map_id FROM pose_revision_agents WHERE revision = :r"),
-                                {"r": scene.pose_revision}).all()
-            map_of = {r.agent_id: str(r.map_id) for r in rows}
-        rev = scene.graph_revision
-        obs = conn.execute(sa.text(
-            "SELECT DISTINCT m.node_id, o.agent_id FROM graph_node_observations m JOIN observations o "
-            "ON o.obs_id = m.obs_id WHERE m.valid_from <= :r AND (m.valid_to IS NULL OR m.valid_to > :r)"),
-            {"r": rev}).all()
-    owner: dict[int, set] = {}
-    for r in obs:
-        owner.setdefault(int(r.node_id), set()).add(r.agent_id)
+    map_of = {} if scene.pose_revision is None else report_reads.agent_maps(store, scene.pose_revision)
+    owner = report_reads.agents_of_nodes(store, scene.graph_revision)
     for layer in ("road",):  # intersections and roads carry the agents that drove them
         for n in store.nodes_as_of(None if as_of is None else scene.graph_revision, layer=layer):
             owner.setdefault(int(n.node_id), set()).update(n.attributes.get("agents", ()) or ())

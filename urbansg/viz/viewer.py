@@ -85,14 +85,9 @@ def html_page(data: dict) -> str:
 
 def source_label(db_url: str) -> str:
     """The store named without credentials."""
-    from sqlalchemy.engine import make_url
+    from graph_store.engine import describe_url
 
-    from graph_store.engine import normalise_url
-
-    url = make_url(normalise_url(db_url))
-    if url.drivername.startswith("duckdb"):
-        return f"duckdb {pathlib.Path(url.database or ':memory:').name}"
-    return f"postgresql {url.host or ''}:{url.port or 5432}/{url.database or ''}"
+    return describe_url(db_url)
 
 
 def write_viewer_store(store, out_html, title: str = "urbansg scene graph") -> pathlib.Path:

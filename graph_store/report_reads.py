@@ -1,0 +1,74 @@
+"""Read-only queries that evaluation, pictures and exports need (both dialects): what they ask the store, named, so
+that no module outside graph_store/ writes SQL."""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import sqlalchemy as sa
+
+
+class MemberObservation(NamedTuple):
+    node_id: int
+    agent_id: str
+    keyframe_seq: int
+    obs_stamp: float | None
+    x: float
+    y: float
+    z: float  # in the keyframe's frame
+
+
+def keyframe_stamps(store) -> dict[tuple[str, int], float]:
+    """(agent, seq) -> stamp of every stored keyframe."""
+    with store.read() as conn:
+        rows = conn.execute(sa.text("SELECT agent_id, seq, stamp FROM keyframes")).all()
+    return {(r.agent_id, int(r.seq)): float(r.stamp) for r in rows}
+
+
+def static_observation_keys(store) -> dict[int, tuple[str, int, int, int]]:
+    """obs_id -> (agent, keyframe seq, batch, index in the batch) of every static observation."""
+    with store.read() as conn:
+        rows = conn.execute(sa.text("SELECT obs_id, agent_id, keyframe_seq, batch, idx FROM observations "
+                                    "WHERE kind = 'static'")).all()
+    return {int(r.obs_id): (r.agent_id, int(r.keyframe_seq), int(r.batch), int(r.idx)) for r in rows}
+
+
+def agents_of_nodes(store, revision: int | None = None) -> dict[int, set[str]]:
+    """node_id -> the agents whose observations the node holds, now or as of ``revision``."""
+    when = "m.valid_to IS NULL" if revision is None else \
+        "m.valid_from <= :r AND (m.valid_to IS NULL OR m.valid_to > :r)"
+    with store.read() as conn:
+        rows = conn.execute(sa.text("SELECT DISTINCT m.node_id, o.agent_id FROM graph_node_observations m "
+                                    f"JOIN observations o ON o.obs_id = m.obs_id WHERE {when}"), {"r": revision}).all()
+    owners: dict[int, set[str]] = {}
+    for r in rows:
+        owners.setdefault(int(r.node_id), set()).add(r.agent_id)
+    return owners
+
+
+def dynamic_members(store) -> list[MemberObservation]:
+    """The current dynamic nodes' member observations, in node then observation order."""
+    with store.read() as conn:
+        rows = conn.execute(sa.text(
+            "SELECT m.node_id, o.agent_id, o.keyframe_seq, o.obs_stamp, o.x, o.y, o.z FROM graph_node_observations m "
+            "JOIN observations o ON o.obs_id = m.obs_id JOIN graph_nodes g ON g.node_id = m.node_id "
+            "WHERE m.valid_to IS NULL AND g.layer = 'dynamic' ORDER BY m.node_id, o.obs_id")).all()
+    return [MemberObservation(int(r.node_id), r.agent_id, int(r.keyframe_seq),
+                              None if r.obs_stamp is None else float(r.obs_stamp), r.x, r.y, r.z) for r in rows]
+
+
+def scene_event_counts(store) -> dict[str, int]:
+    """Events per kind that touch a node outside the map layer (keyframe nodes follow every pose change)."""
+    with store.read() as conn:
+        rows = conn.execute(sa.text(
+            "SELECT e.kind, count(DISTINCT e.event_id) AS n FROM graph_events e JOIN graph_event_nodes en "
+            "ON en.event_id = e.event_id JOIN graph_nodes g ON g.node_id = en.node_id WHERE g.layer <> 'map' "
+            "GROUP BY e.kind")).all()
+    return {r.kind: int(r.n) for r in rows}
+
+
+def agent_maps(store, pose_revision: int) -> dict[str, str]:
+    """agent -> map id in one pose revision."""
+    with store.read() as conn:
+        rows = conn.execute(sa.text("SELECT agent_id, map_id FROM pose_revision_agents WHERE revision = :r"),
+                            {"r": pose_revision}).all()
+    return {r.agent_id: str(r.map_id) for r in rows}
