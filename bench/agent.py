@@ -140,7 +140,7 @@ def drift(drift_frames: int) -> dict:
     from evo.core import metrics
     from evo.core.trajectory import PosePath3D
 
-    from agent.evaluation import endpoint_drift
+    from urbansg.evaluation.agent_run import endpoint_drift
     from urbansg.sources.spec import open_dataset
 
     source = open_dataset(OXFORD, agent=0, agents=1, frames=drift_frames, cameras=0)
@@ -173,7 +173,7 @@ def quality(frames: list, sim, config: AgentConfig | None = None) -> dict:
     """
     from scipy.spatial import cKDTree
 
-    from agent.evaluation import identity_switches, nearest_actor, static_precision_recall, to_world
+    from urbansg.evaluation.agent_run import identity_switches, nearest_actor, static_precision_recall, to_world
 
     res = []
     run(Frames(frames, "oxford"), config or AgentConfig(), SimulatedDetector(), None, on_frame=res.append)

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from urbansg.core.agent_config import OdometryConfig, PreprocessConfig
-from agent.evaluation import endpoint_drift
+from urbansg.evaluation.agent_run import endpoint_drift
 from agent.odometry import LidarOdometry
 from agent.preprocess import preprocess
 from urbansg.core.geometry import inverse

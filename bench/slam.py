@@ -6,7 +6,7 @@ Parts: Scan Context (descriptor + ring-key search + FFT column-shift distances, 
 in the database), scan preparation and one GICP verification (real simulated scans), optimisation
 (ISAM2 update of a synthetic 3-agent graph of that size; a loop-closing update; reading all poses
 for a revision). Alternatives measured in the same run: faiss vs scipy cKDTree vs numpy ring-key
-search, ISAM2 vs batch LM. Per-keyframe totals use the verification rate measured by slam.evaluate.
+search, ISAM2 vs batch LM. Per-keyframe totals use the verification rate measured by urbansg.evaluation.slam_run.
 """
 from __future__ import annotations
 
@@ -125,7 +125,7 @@ def bench_optimisation(n: int, rng, config: SlamConfig) -> dict:
 
 
 def bench_verification(config: SlamConfig) -> dict:
-    from slam.simdata import simulate_keyframes
+    from urbansg.evaluation.slam_sim import simulate_keyframes
     from slam.verification import prepare_for_matching, verify_loop
 
     sim = simulate_keyframes("sim:procedural?seed=3", agents=2, spacing=4.0, max_keyframes=(3, 3),
@@ -147,7 +147,7 @@ def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", default="5000,20000,50000")
     parser.add_argument("--verify-rate", type=float, default=0.23,
-                        help="GICP verifications per keyframe (measured by slam.evaluate)")
+                        help="GICP verifications per keyframe (measured by urbansg.evaluation.slam_run)")
     parser.add_argument("--loop-rate", type=float, default=0.05, help="accepted loop edges per keyframe")
     args = parser.parse_args(argv)
     config = SlamConfig()

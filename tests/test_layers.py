@@ -113,3 +113,10 @@ def test_the_vehicle_never_imports_the_store():
     found = [f"{name} imports {m}" for name, path in _modules() if name.startswith(VEHICLE)
              for m in _imports(path) if m.split(".")[0] in store]
     assert found == []
+
+
+def test_the_root_conftest_loads_no_database_stack():
+    code = ("import sys; sys.path.insert(0, 'tests'); import conftest\n"
+            "print(sorted(m for m in ('sqlalchemy', 'duckdb', 'psycopg', 'graph_store.store', 'grpc') if m in sys.modules))")
+    loaded = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, check=True)
+    assert loaded.stdout.strip() == "[]", loaded.stdout

@@ -7,7 +7,7 @@ from scipy.spatial import cKDTree
 
 from urbansg.core.agent_config import AgentConfig, KeyframeConfig, PerceptionConfig
 from agent.detectors.sim import SimulatedDetector
-from agent.evaluation import identity_switches, nearest_actor, static_precision_recall, to_world
+from urbansg.evaluation.agent_run import identity_switches, nearest_actor, static_precision_recall, to_world
 from agent.runner import run
 from agent.sink import MemorySink
 from urbansg.core import classes

@@ -14,17 +14,17 @@ def sim_keyframes(pytestconfig):
     import pickle
     from pathlib import Path
 
-    import slam.simdata
-    from slam.simdata import simulate_keyframes
+    import urbansg.evaluation.slam_sim
+    from urbansg.evaluation.slam_sim import simulate_keyframes
 
     # Windows chosen around the routes' overlaps (agent0 meets agent1 at its keyframes ~43-111, agent2 ~110-183).
     params = dict(spec="sim:procedural?seed=3", agents=3, spacing=4.0, max_keyframes=(85, 50, 40), azimuth_steps=700,
                   start_keyframe=(35, 15, 80), seed=1)
     import urbansg.sources.sim as sim
 
-    sources = [Path(slam.simdata.__file__), *sorted(Path(sim.__file__).parent.glob("*.py"))]
+    sources = [Path(urbansg.evaluation.slam_sim.__file__), *sorted(Path(sim.__file__).parent.glob("*.py"))]
     source = b"".join(p.read_bytes() for p in sources)
-    digest = hashlib.sha256(repr(sorted(params.items())).encode() + source).hexdigest()[:16]
+    digest = hashlib.sha256(repr(sorted(params.items())).encode() + source + simulate_keyframes.__module__.encode()).hexdigest()[:16]  # pickles name their module
     path = pytestconfig.cache.mkdir("urbansg-slam-sim") / f"{digest}.pkl"
     if path.exists():
         return pickle.loads(path.read_bytes())
@@ -61,14 +61,14 @@ def opposite_keyframes(pytestconfig):
     from pathlib import Path
 
     import urbansg.sources.sim as sim
-    import slam.simdata
-    from slam.simdata import simulate_keyframes
+    import urbansg.evaluation.slam_sim
+    from urbansg.evaluation.slam_sim import simulate_keyframes
 
     params = dict(spec="sim:procedural?seed=3", agents=2, spacing=4.0, max_keyframes=200, azimuth_steps=700,
                   seed=1, route_nodes=((6, 7, 8, 9), (10, 9, 8, 7, 6)), start_keyframe=(0, 20))
-    sources = [Path(slam.simdata.__file__), *sorted(Path(sim.__file__).parent.glob("*.py"))]
+    sources = [Path(urbansg.evaluation.slam_sim.__file__), *sorted(Path(sim.__file__).parent.glob("*.py"))]
     source = b"".join(p.read_bytes() for p in sources)
-    digest = hashlib.sha256(repr(sorted(params.items())).encode() + source).hexdigest()[:16]
+    digest = hashlib.sha256(repr(sorted(params.items())).encode() + source + simulate_keyframes.__module__.encode()).hexdigest()[:16]  # pickles name their module
     path = pytestconfig.cache.mkdir("urbansg-slam-sim") / f"opposite-{digest}.pkl"
     if path.exists():
         return pickle.loads(path.read_bytes())

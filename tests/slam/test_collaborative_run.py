@@ -10,7 +10,7 @@ from graph_store.migrate import upgrade_to_head
 from urbansg.core.slam_config import SlamConfig
 from slam.engine import LoopEdge, SlamEngine
 from slam.export import export_trajectories
-from slam.simdata import write_keyframes
+from urbansg.evaluation.slam_sim import write_keyframes
 from slam.worker import SlamWorker
 from slam_testkit import SUBSET, edge_error, engine_ate
 

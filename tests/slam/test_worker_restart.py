@@ -15,7 +15,7 @@ import pytest
 from graph_store import open_store, slam_tables
 from graph_store.migrate import upgrade_to_head
 from urbansg.core.slam_config import SlamConfig
-from slam.simdata import write_keyframes
+from urbansg.evaluation.slam_sim import write_keyframes
 from slam.worker import SlamWorker
 from slam_testkit import SUBSET
 

@@ -7,7 +7,7 @@ into the estimate's frame by one rigid Umeyama alignment per map (over that map'
 the static objects and junctions of every map are brought into the largest map's frame through their own map's
 alignment (ground truth as the bridge). The alignment is
 Umeyama in the ground plane (yaw and translation): both frames are gravity-aligned. With the maps joined
-this is one alignment for everything, as slam/evaluate.py does.
+this is one alignment for everything, as urbansg/evaluation/slam_run.py does.
 
 Dynamic tracks go the other way: each track's observations (world positions from the keyframes' latest poses) are
 brought into the ground-truth frame through the inverse of their agent's map alignment, and their store stamps to

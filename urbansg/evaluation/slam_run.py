@@ -1,6 +1,6 @@
 """Evaluation on simulated runs of 1, 2 and 3 agents over overlapping routes (results in docs/SLAM.md).
 
-    .venv/bin/python -m slam.evaluate [--keyframes 250] [--spacing 4] [--seed 3]
+    .venv/bin/python -m urbansg.evaluation.slam_run [--keyframes 250] [--spacing 4] [--seed 3]
 
 Per run: ATE (m, all agents jointly, rigid alignment), KITTI-style relative errors (%, deg/km; mean over
 agents, segments 100-400 m), odometry-only errors for comparison, loop edges accepted (inter/intra-agent)
@@ -18,7 +18,7 @@ import numpy as np
 from urbansg.core.slam_config import SlamConfig
 from slam.engine import SlamEngine
 from slam.metrics import ate_rmse, kitti_relative_error
-from slam.simdata import SimKeyframes, simulate_keyframes
+from urbansg.evaluation.slam_sim import SimKeyframes, simulate_keyframes
 from urbansg.core.geometry import inverse, pose_error
 
 
