@@ -6,6 +6,9 @@ from typing import NamedTuple
 
 import sqlalchemy as sa
 
+from graph_store.scene_reads import row_to_version
+from urbansg.core.records import NodeVersion
+
 
 class MemberObservation(NamedTuple):
     node_id: int
@@ -72,3 +75,39 @@ def agent_maps(store, pose_revision: int) -> dict[str, str]:
         rows = conn.execute(sa.text("SELECT agent_id, map_id FROM pose_revision_agents WHERE revision = :r"),
                             {"r": pose_revision}).all()
     return {r.agent_id: str(r.map_id) for r in rows}
+
+
+def loop_revisions(store) -> dict[int, int]:
+    """edge id -> the pose revision that accepted it (the loop edge itself does not carry it)."""
+    with store.read() as conn:
+        return {int(r[0]): int(r[1]) for r in conn.exec_driver_sql("SELECT edge_id, revision FROM slam_loop_edges")}
+
+
+# -- the whole history (for the viewer) --
+_VERSION_COLUMNS = ("node_id, layer, kind, version, valid_from, valid_to, label, x, y, z, box_cx, box_cy, box_cz, "
+                    "box_sx, box_sy, box_sz, box_qw, box_qx, box_qy, box_qz, attributes")
+
+
+def all_node_versions(store) -> list[NodeVersion]:
+    """Every version of every node, in one read of the ``graph_node_history`` view (migration 0003).
+
+    ``Store.node_history`` per node would be one query per node (seconds for 10k nodes).
+    """
+    with store.read() as conn:
+        rows = conn.exec_driver_sql(f"SELECT {_VERSION_COLUMNS} FROM graph_node_history "
+                                    "ORDER BY node_id, version").all()
+    return [row_to_version(r) for r in rows]
+
+
+def all_edges(store) -> list[tuple]:
+    """(edge_id, source, target, kind, valid_from, valid_to, attributes) of every edge version."""
+    import json
+
+    with store.read() as conn:
+        rows = conn.exec_driver_sql("SELECT edge_id, source, target, kind, valid_from, valid_to, attributes "
+                                    "FROM graph_edges ORDER BY edge_id").all()
+    out = []
+    for r in rows:
+        attrs = r[6] if isinstance(r[6], dict) else json.loads(r[6] or "{}")
+        out.append((int(r[0]), int(r[1]), int(r[2]), r[3], int(r[4]), None if r[5] is None else int(r[5]), attrs))
+    return out

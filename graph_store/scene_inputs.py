@@ -15,7 +15,7 @@ import numpy as np
 import sqlalchemy as sa
 
 from graph_store.columns import POSE_FIELDS, pose_from_row
-from urbansg.core.records import Box3
+from urbansg.core.records import Box3, LoopEdge
 
 _OBS_COLUMNS = ("obs_id, agent_id, keyframe_seq, kind, label, score, camera_id, track_instance_id, obs_stamp, "
                 "x, y, z, box_cx, box_cy, box_cz, box_sx, box_sy, box_sz, box_qw, box_qx, box_qy, box_qz")
@@ -206,13 +206,13 @@ def keyframe_rows(conn: sa.Connection, keys, with_scans: bool = False) -> dict[t
     return out
 
 
-def loop_edges_between(conn: sa.Connection, after: int, until: int) -> list[tuple]:
-    """(edge_id, (agent, seq), (agent, seq), kind) of the loop closures accepted in pose revisions (after, until]."""
-    rows = conn.execute(sa.text(
-        "SELECT edge_id, target_agent, target_seq, source_agent, source_seq, kind FROM slam_loop_edges "
-        "WHERE revision > :a AND revision <= :u ORDER BY edge_id"), {"a": after, "u": until}).all()
-    return [(int(r.edge_id), (r.target_agent, int(r.target_seq)), (r.source_agent, int(r.source_seq)), r.kind)
-            for r in rows]
+def loop_edges_between(conn: sa.Connection, after: int, until: int) -> list[LoopEdge]:
+    """The loop closures accepted in pose revisions (after, until], in edge order."""
+    from graph_store.slam_tables import loop_edge_of_row
+
+    rows = conn.execute(sa.text("SELECT * FROM slam_loop_edges WHERE revision > :a AND revision <= :u "
+                                "ORDER BY edge_id"), {"a": after, "u": until}).all()
+    return [loop_edge_of_row(r) for r in rows]
 
 
 def static_points(conn: sa.Connection, obs_ids, max_points: int = 400) -> dict[int, np.ndarray]:

@@ -5,20 +5,17 @@ with the batch's slam rows in ONE transaction: a crash leaves either all of a ba
 """
 from __future__ import annotations
 
-import json
 import math
-import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import sqlalchemy as sa
 
-from graph_store import backends
 from graph_store.bulk import bulk_insert
 from graph_store.store import insert_pose_revision
 from graph_store.columns import POSE_FIELDS, pose_columns, pose_from_row
-from urbansg.core.records import AgentTransformRecord, KeyframePoseRecord
+from urbansg.core.records import AgentTransformRecord, KeyframePoseRecord, LoopEdge
 
 
 @dataclass(frozen=True)
@@ -30,25 +27,9 @@ class SlamKeyframeRow:
     descriptor: bytes
 
 
-@dataclass(frozen=True)
-class LoopEdgeRow:
-    edge_id: int
-    query_arrival: int
-    target_agent: str
-    target_seq: int
-    source_agent: str
-    source_seq: int
-    T_target_source: np.ndarray
-    kind: str
-    sc_distance: float | None
-    fitness: float
-    inlier_ratio: float
-    joined: bool
-
-
 def commit_slam_batch(store, cause: str, agents: Sequence[AgentTransformRecord],
                       keyframes: Sequence[KeyframePoseRecord], diagnostics: dict,
-                      consumed: Sequence[SlamKeyframeRow], edges: Sequence[LoopEdgeRow]) -> int:
+                      consumed: Sequence[SlamKeyframeRow], edges: Sequence[LoopEdge]) -> int:
     with store.write() as conn:
         revision = insert_pose_revision(conn, cause, agents, keyframes, diagnostics)
         bulk_insert(conn, "slam_keyframes", {
@@ -80,13 +61,18 @@ def last_consumed_arrival(store) -> int:
         return int(conn.execute(sa.text("SELECT coalesce(max(arrival), 0) FROM slam_keyframes")).scalar_one())
 
 
-def loop_edges(store) -> list[LoopEdgeRow]:
+def loop_edges(store) -> list[LoopEdge]:
     with store.read() as conn:
         rows = conn.execute(sa.text("SELECT * FROM slam_loop_edges ORDER BY edge_id")).all()
-    return [LoopEdgeRow(r.edge_id, r.query_arrival, r.target_agent, r.target_seq, r.source_agent, r.source_seq,
-                        pose_from_row(r, "target_source"), r.kind,
-                        None if r.sc_distance is None else float(r.sc_distance), r.fitness, r.inlier_ratio,
-                        bool(r.joined)) for r in rows]
+    return [loop_edge_of_row(r) for r in rows]
+
+
+def loop_edge_of_row(r) -> LoopEdge:
+    """A row of slam_loop_edges as the one loop-edge type."""
+    return LoopEdge(int(r.query_arrival), r.target_agent, int(r.target_seq), r.source_agent, int(r.source_seq),
+                    pose_from_row(r, "target_source"), r.kind,
+                    float("nan") if r.sc_distance is None else float(r.sc_distance), float(r.fitness),
+                    float(r.inlier_ratio), bool(r.joined), int(r.edge_id))
 
 
 def latest_keyframe_poses(store) -> dict[tuple[str, int], np.ndarray]:

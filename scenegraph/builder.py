@@ -25,7 +25,7 @@ from graph_store import scene_inputs as inputs
 from graph_store.scene_inputs import BuilderProgress
 from graph_store.scene_writer import GraphRevisionWriter
 from graph_store.worker_lock import worker_lock
-from scenegraph.builder_state import (BuilderState, keyframe_infos, keyframe_maps, loop_links, moved, restore,
+from scenegraph.builder_state import (BuilderState, keyframe_infos, keyframe_maps, moved, restore,
                                       static_observation, tracks_of)
 from scenegraph.builder_sync import LazyRevision, sync_links, sync_map, sync_roads, sync_tracks, write_fusion_diff
 from urbansg.core.scenegraph_config import SceneGraphConfig
@@ -130,7 +130,7 @@ class SceneGraphBuilder:
         """Keyframe nodes at their new poses, odometry edges, and the loop closures of revisions (after, until]."""
         m = self.state.map_layer
         infos = keyframe_infos(inputs.keyframe_rows(conn, [k for k in new_poses if k not in m.node_of]))
-        loops = loop_links(inputs.loop_edges_between(conn, after, until))
+        loops = inputs.loop_edges_between(conn, after, until)
         if new_poses or loops:
             sync_map(rev, new_poses, infos, loops, self.state)
 

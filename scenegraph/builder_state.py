@@ -21,7 +21,8 @@ from graph_store.scene_inputs import BuilderProgress, ObservationRow
 from urbansg.core.scenegraph_config import BuilderParams, SceneGraphConfig
 from scenegraph.fusion import FusionState, StaticObservation
 from scenegraph.labels import DYNAMIC, STATIC, canonical_label
-from scenegraph.maplayer import KeyframeInfo, LoopLink, MapLayerState, semantic_histogram
+from scenegraph.maplayer import KeyframeInfo, MapLayerState, semantic_histogram
+from urbansg.core.records import LoopEdge
 from scenegraph.roads import Intersection, IntersectionDiff, Road, RoadGraph
 from scenegraph.tracks import DynamicObservation, Track, build_tracks
 from urbansg.core.errors import InvariantError
@@ -126,7 +127,7 @@ def restore(store, config: SceneGraphConfig) -> BuilderState:
         nodes = scene_reads.nodes_as_of(conn)
         edges = inputs.current_edges(conn, ("on",))
         map_edges = inputs.current_edges(conn, ("odometry", "loop"))
-        loops = loop_links(inputs.loop_edges_between(conn, 0, progress.pose_revision))
+        loops = inputs.loop_edges_between(conn, 0, progress.pose_revision)
         every_intersection_id = inputs.max_attribute(conn, "road", "intersection", "intersection_id")
         every_road_id = inputs.max_attribute(conn, "road", "road", "road_id")
         road_edges = inputs.current_edges(conn, ("road_from", "road_to"))
@@ -144,11 +145,7 @@ def keyframe_infos(rows: dict) -> dict[tuple, KeyframeInfo]:
     return {k: KeyframeInfo(k, stamp, n, semantic_histogram(labels)) for k, (stamp, n, labels, *_) in rows.items()}
 
 
-def loop_links(rows: list[tuple]) -> list[LoopLink]:
-    return [LoopLink(eid, a, b, kind, a[0] != b[0]) for eid, a, b, kind in rows]
-
-
-def _restore_map(m: MapLayerState, nodes, edges, loops: list[LoopLink]) -> None:
+def _restore_map(m: MapLayerState, nodes, edges, loops: list[LoopEdge]) -> None:
     key_of = {}
     for n in nodes:
         key = (n.attributes["agent_id"], int(n.attributes["seq"]))
@@ -161,7 +158,7 @@ def _restore_map(m: MapLayerState, nodes, edges, loops: list[LoopLink]) -> None:
             m.odometry_edge[key_of[src]] = (eid, key_of[dst][1])
     linked = {(key_of[src], key_of[dst]) for _, src, dst, kind in edges if kind == "loop"}
     for loop in loops:
-        if (loop.b, loop.a) in linked:
+        if (loop.source, loop.target) in linked:
             m.loops.add(loop.edge_id)
         else:
             m.pending_loops[loop.edge_id] = loop

@@ -252,7 +252,7 @@ def sync_links(rev: LazyRevision, node_ids: set[int], state: BuilderState, param
 def sync_map(rev: LazyRevision, new_poses: dict, infos: dict, loops: list, state: BuilderState) -> int:
     """Stage keyframe nodes for ``new_poses`` (create or retransform), their odometry edges, and loop edges.
 
-    ``infos``: KeyframeInfo of the keyframes that have no node yet; ``loops``: LoopLinks newly accepted.
+    ``infos``: KeyframeInfo of the keyframes that have no node yet; ``loops``: LoopEdges newly accepted.
     Returns the number of keyframe nodes written.
     """
     m = state.map_layer
@@ -267,8 +267,8 @@ def sync_map(rev: LazyRevision, new_poses: dict, infos: dict, loops: list, state
                                            attributes=attributes)
         _link_odometry(rev, key, m)
     for loop in [*m.pending_loops.values(), *loops]:
-        if loop.a in m.node_of and loop.b in m.node_of:
-            rev.w.add_edge(m.node_of[loop.b], m.node_of[loop.a], "loop",
+        if loop.target in m.node_of and loop.source in m.node_of:
+            rev.w.add_edge(m.node_of[loop.source], m.node_of[loop.target], "loop",
                            {"slam_edge_id": loop.edge_id, "kind": loop.kind, "inter_agent": loop.inter_agent})
             m.loops.add(loop.edge_id)
             m.pending_loops.pop(loop.edge_id, None)

@@ -14,6 +14,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from urbansg.core.classes import CLASS_NAMES, unpack_labels
+from urbansg.core.records import LoopEdge
 
 KeyframeKey = tuple[str, int]  # (agent_id, seq)
 
@@ -26,15 +27,6 @@ class KeyframeInfo:
     semantic_points: dict[str, int]  # class name -> points of that class in the keyframe's scan (empty: unlabelled)
 
 
-@dataclass(frozen=True)
-class LoopLink:
-    edge_id: int  # the SLAM worker's loop edge id
-    a: KeyframeKey
-    b: KeyframeKey
-    kind: str  # scancontext | proximity
-    inter_agent: bool
-
-
 @dataclass
 class MapLayerState:
     """Node ids of the map layer and its edges, mirrored from the store."""
@@ -42,7 +34,7 @@ class MapLayerState:
     seqs: dict[str, list[int]] = field(default_factory=dict)  # agent -> sorted seqs that have a node
     odometry_edge: dict[KeyframeKey, tuple[int, int]] = field(default_factory=dict)  # from key -> (edge id, to seq)
     loops: set[int] = field(default_factory=set)  # loop edge ids already in the graph
-    pending_loops: dict[int, LoopLink] = field(default_factory=dict)  # loops whose keyframes have no node yet
+    pending_loops: dict[int, LoopEdge] = field(default_factory=dict)  # loops whose keyframes have no node yet
 
 
 def semantic_histogram(labels: bytes | None) -> dict[str, int]:

@@ -20,23 +20,7 @@ from slam.maps import MapRegistry
 from slam.posegraph import PoseGraph
 from slam.verification import prepare_for_matching, verify_loop
 from urbansg.core.geometry import matrix_from_tq, pose_error, pose_from_xy_yaw
-
-
-@dataclass(frozen=True)
-class LoopEdge:
-    """A verified loop: T_target_source maps the query (source) keyframe into the candidate (target)."""
-
-    query_arrival: int
-    target_agent: str
-    target_seq: int
-    source_agent: str
-    source_seq: int
-    T_target_source: np.ndarray
-    kind: str  # "scancontext" | "proximity"
-    sc_distance: float
-    fitness: float
-    inlier_ratio: float
-    joined: bool = False  # this edge joined two maps
+from urbansg.core.records import LoopEdge
 
 
 @dataclass

@@ -12,6 +12,7 @@ import logging
 import threading
 import time
 from collections import defaultdict
+from dataclasses import replace
 
 import numpy as np
 
@@ -19,7 +20,8 @@ from graph_store import slam_tables
 from urbansg.core.records import AgentTransformRecord, KeyframePoseRecord, KeyframeRecord
 from graph_store.worker_lock import worker_lock
 from urbansg.core.slam_config import SlamConfig
-from slam.engine import LoopEdge, SlamEngine
+from slam.engine import SlamEngine
+from urbansg.core.records import LoopEdge
 
 log = logging.getLogger("urbansg.slam")
 
@@ -42,10 +44,7 @@ class SlamWorker:
         edges = defaultdict(list)
         stored_edges = slam_tables.loop_edges(self.store)
         for e in stored_edges:
-            edges[e.query_arrival].append(LoopEdge(e.query_arrival, e.target_agent, e.target_seq, e.source_agent,
-                                                   e.source_seq, e.T_target_source, e.kind,
-                                                   float("nan") if e.sc_distance is None else e.sc_distance,
-                                                   e.fitness, e.inlier_ratio, e.joined))
+            edges[e.query_arrival].append(e)
         odom = self._odometry(consumed[-1].arrival if consumed else 0)
         shape = (self.config.sc_rings, self.config.sc_sectors)
         for row in consumed:
@@ -103,11 +102,7 @@ class SlamWorker:
         changed = self._changed(keys, T)
         kf_records = [KeyframePoseRecord(*self.engine.nodes[k], T[i]) for i, k in zip(changed, keys[changed])]
         agents = [AgentTransformRecord(a, m, T_wo) for a, (m, T_wo) in sorted(self.engine.world_odom().items())]
-        rows = []
-        for e in edges:
-            rows.append(slam_tables.LoopEdgeRow(self.next_edge_id + len(rows), e.query_arrival, e.target_agent,
-                                                e.target_seq, e.source_agent, e.source_seq, e.T_target_source,
-                                                e.kind, e.sc_distance, e.fitness, e.inlier_ratio, e.joined))
+        rows = [replace(e, edge_id=self.next_edge_id + i) for i, e in enumerate(edges)]
         after = self.engine.timings.as_ms()
         cause = "map_join" if any(e.joined for e in edges) else "loop_closure" if edges else "keyframes"
         diagnostics = {

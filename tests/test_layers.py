@@ -48,12 +48,16 @@ def test_the_algorithms_load_no_wire_no_sql_and_no_store():
 
 
 def test_sql_stays_in_the_store_except_the_known_debts():
+    """No module outside graph_store/ imports a database library or runs SQL on a store connection (the demo's
+    figures go through the public read-only Sql call, like any analyst's)."""
     users = set()
     for path in REPO.glob("*/**/*.py"):
         rel = path.relative_to(REPO)
         if rel.parts[0] not in PROJECT or rel.parts[0] in ("graph_store", "migrations") or rel.parts[:2] == ("urbansg", "v1"):
             continue
-        if any(m.split(".")[0] in ("sqlalchemy", "duckdb", "psycopg") for m in _imports(path)):
+        text = path.read_text()
+        if any(m.split(".")[0] in ("sqlalchemy", "duckdb", "psycopg") for m in _imports(path)) or \
+                "exec_driver_sql(" in text or "sa.text(" in text:
             users.add(rel.as_posix())
     assert users == SQL_OUTSIDE_THE_STORE, (f"new: {sorted(users - SQL_OUTSIDE_THE_STORE)}; "
                                             f"gone (remove from the list): {sorted(SQL_OUTSIDE_THE_STORE - users)}")

@@ -9,7 +9,8 @@ import pytest
 from scipy.optimize import minimize
 
 from urbansg.evaluation.groundtruth import GroundTruth, GtActor, GtObject, turned_junctions
-from urbansg.evaluation.report import (LoopEdge, ReportInputs, StaticNode, TrackNode, compute_report, judge_events,
+from urbansg.core.records import LoopEdge
+from urbansg.evaluation.report import (ReportInputs, StaticNode, TrackNode, compute_report, judge_events,
                                majority_instance, move_box, merge_is_right, read_inputs, split_is_right)
 from urbansg.core.records import Box3
 from scenegraph.boxes import GroundBox
@@ -57,8 +58,8 @@ def run():
     junctions = np.array([[120.0, 0.0], [80.0, -4.0], [1000.0, 1000.0]])  # the two corners and one far away
     trajectories = {a: np.array([gt[k][:2, 3] for k in sorted(gt) if k[0] == a]) for a in ("a0", "a1")}
     predicted = np.array([(T_est_gt @ np.array([120.0, 3.0, 0.0, 1.0]))[:2], [900.0, 900.0]])
-    right = LoopEdge(("a0", 10), ("a1", 20), np.linalg.inv(gt[("a0", 10)]) @ gt[("a1", 20)])
-    wrong = LoopEdge(("a0", 5), ("a0", 40), np.linalg.inv(gt[("a0", 5)]) @ gt[("a0", 40)] @ pose(2.0, 0.0, 0.0))
+    right = LoopEdge.between(("a0", 10), ("a1", 20), np.linalg.inv(gt[("a0", 10)]) @ gt[("a1", 20)])
+    wrong = LoopEdge.between(("a0", 5), ("a0", 40), np.linalg.inv(gt[("a0", 5)]) @ gt[("a0", 40)] @ pose(2.0, 0.0, 0.0))
     inputs = ReportInputs(est, {"a0": "m", "a1": "m"}, (right, wrong), nodes, predicted, (True, False, False),
                           {"merge": 2, "split": 1, "create": 9})
     truth = GroundTruth(gt, objects, frozenset({1, 2, 3, 4}), frozenset({1, 3}), junctions, trajectories)

@@ -13,7 +13,8 @@ from scipy.spatial.transform import Rotation
 
 from urbansg.core.classes import CAR, CLASS_NAMES, POLE, ROAD, pack_labels
 from urbansg.core.records import AgentTransformRecord, KeyframePoseRecord, KeyframeRecord
-from graph_store.slam_tables import LoopEdgeRow, commit_slam_batch
+from graph_store.slam_tables import commit_slam_batch
+from urbansg.core.records import LoopEdge
 from scenegraph.builder import SceneGraphBuilder
 from scenegraph.maplayer import KeyframeInfo, keyframe_fields, neighbours, pose_of_node, semantic_cloud, semantic_histogram
 from sg_store_data import ingest, pose, publish
@@ -88,7 +89,7 @@ def map_graph(store, kind: str) -> nx.DiGraph:
 
 def publish_with_loop(store, poses: dict, target: tuple, source: tuple) -> int:
     agents = sorted({a for a, _ in poses})
-    edge = LoopEdgeRow(1, 0, target[0], target[1], source[0], source[1], np.eye(4), "scancontext", 0.1, 0.5, 0.9, True)
+    edge = LoopEdge(0, target[0], target[1], source[0], source[1], np.eye(4), "scancontext", 0.1, 0.5, 0.9, True, 1)
     return commit_slam_batch(store, "loop", [AgentTransformRecord(a, f"map-{a}", np.eye(4)) for a in agents],
                              [KeyframePoseRecord(a, s, T) for (a, s), T in sorted(poses.items())], {}, [], [edge])
 

@@ -3,12 +3,12 @@ from __future__ import annotations
 
 import networkx as nx
 import numpy as np
-import pytest
 
 from graph_store import open_store, slam_tables
 from graph_store.migrate import upgrade_to_head
 from urbansg.core.slam_config import SlamConfig
-from slam.engine import LoopEdge, SlamEngine
+from slam.engine import SlamEngine
+from urbansg.core.records import LoopEdge
 from slam.export import export_trajectories
 from urbansg.evaluation.slam_sim import write_keyframes
 from slam.worker import SlamWorker

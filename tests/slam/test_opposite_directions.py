@@ -70,7 +70,8 @@ def test_confirmations_found_in_different_tries_add_up(monkeypatch):
     together, a later try does not verify the pairs found before again, and a refusal drops the waiting join.
     (Before, a join whose tries each found one of its two confirmations never joined: the showcase demo's agent 2
     on one arrival order.) The geometry of each try is the real engine's; here it is replaced by a script."""
-    from slam.engine import LoopEdge, SlamEngine, _PendingJoin
+    from slam.engine import SlamEngine, _PendingJoin
+    from urbansg.core.records import LoopEdge
 
     engine = SlamEngine(SlamConfig(join_confirmations=2, join_pending_m=100.0))
     desc = np.zeros((engine.params.rings, engine.params.sectors))

@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from graph_store import slam_tables
+from urbansg.core.records import LoopEdge
 from graph_store.migrate import downgrade_engine, head_revision, upgrade_engine
 from urbansg.core.records import AgentTransformRecord, KeyframePoseRecord
 from helpers import keyframe_record, random_pose
@@ -19,7 +20,7 @@ def test_a_batch_commits_revision_keyframes_and_edges_together(store):
     desc = np.arange(1200, dtype="<f4").tobytes()
     consumed = [slam_tables.SlamKeyframeRow(k.arrival, i, k.agent_id, k.seq, desc) for i, k in enumerate(kfs[:4])]
     T_edge = random_pose(rng)
-    edge = slam_tables.LoopEdgeRow(0, kfs[3].arrival, "a1", 0, "a2", 0, T_edge, "scancontext", 0.12, 0.3, 0.9, True)
+    edge = LoopEdge(kfs[3].arrival, "a1", 0, "a2", 0, T_edge, "scancontext", 0.12, 0.3, 0.9, True, edge_id=0)
     poses = {(k.agent_id, k.seq): random_pose(rng) for k in kfs[:4]}
     rev1 = slam_tables.commit_slam_batch(
         store, "map_join", [AgentTransformRecord("a1", "map-a1", np.eye(4)), AgentTransformRecord("a2", "map-a1", T_edge)],

@@ -15,7 +15,7 @@ import numpy as np
 
 from graph_store import slam_tables
 from urbansg.core.records import (
-    AgentTransformRecord, Box3, DynamicObservationRecord, KeyframePoseRecord, KeyframeRecord,
+    AgentTransformRecord, Box3, DynamicObservationRecord, KeyframePoseRecord, KeyframeRecord, LoopEdge,
     ObservationBatchRecord, StaticObservationRecord,
 )
 
@@ -51,9 +51,9 @@ def publish(store, poses: dict, cause: str = "test", loops=(), maps: dict | None
         [KeyframePoseRecord(a, s, T) for (a, s), T in sorted(poses.items())], {}, [], list(loops))
 
 
-def loop(edge_id: int, target: tuple, source: tuple, kind: str = "scancontext") -> slam_tables.LoopEdgeRow:
-    return slam_tables.LoopEdgeRow(edge_id, 0, target[0], target[1], source[0], source[1], np.eye(4), kind,
-                                   0.1, 0.2, 0.9, target[0] != source[0])
+def loop(edge_id: int, target: tuple, source: tuple, kind: str = "scancontext") -> LoopEdge:
+    return LoopEdge(0, target[0], target[1], source[0], source[1], np.eye(4), kind,
+                    0.1, 0.2, 0.9, target[0] != source[0], edge_id)
 
 
 def ingest(store, items) -> None:

@@ -74,6 +74,46 @@ class ObservationBatchRecord:
     content_hash: str
 
 
+@dataclass(frozen=True)
+class LoopEdge:
+    """A verified loop closure, the one type of it everywhere (engine, store, map layer, evaluation):
+    ``T_target_source`` maps the query (source) keyframe into the candidate (target). ``edge_id`` is given once the
+    SLAM worker has stored it."""
+
+    query_arrival: int
+    target_agent: str
+    target_seq: int
+    source_agent: str
+    source_seq: int
+    T_target_source: np.ndarray
+    kind: str  # "scancontext" | "proximity"
+    sc_distance: float  # NaN when the candidate did not come from Scan Context
+    fitness: float
+    inlier_ratio: float
+    joined: bool = False  # this edge joined two maps
+    edge_id: int | None = None
+
+    @property
+    def target(self) -> tuple[str, int]:
+        return (self.target_agent, self.target_seq)
+
+    @property
+    def source(self) -> tuple[str, int]:
+        return (self.source_agent, self.source_seq)
+
+    @property
+    def inter_agent(self) -> bool:
+        return self.target_agent != self.source_agent
+
+    @classmethod
+    def between(cls, target: tuple[str, int], source: tuple[str, int], T_target_source: np.ndarray,
+                kind: str = "scancontext", edge_id: int | None = None) -> "LoopEdge":
+        """An edge known only by its ends and transform (evaluation, tests): no verification diagnostics."""
+        nan = float("nan")
+        return cls(0, target[0], int(target[1]), source[0], int(source[1]), T_target_source, kind, nan, nan, nan,
+                   edge_id=edge_id)
+
+
 class WriteStatus(enum.Enum):
     STORED = "stored"
     DUPLICATE = "duplicate"  # identical content already stored; nothing written

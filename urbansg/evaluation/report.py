@@ -24,6 +24,7 @@ import numpy as np
 
 from urbansg.evaluation.groundtruth import GroundTruth
 from scenegraph.boxes import GroundBox
+from urbansg.core.records import LoopEdge
 from urbansg.core.scenegraph_config import EvalParams, TrackParams
 from scenegraph.evaluate import (TRACK_FOLLOW_M, LabelledBox, TrackScores, TrackToScore, dynamic_track_scores,
                                  intersection_scores, static_object_scores)
@@ -38,13 +39,6 @@ class StaticNode:
     label: str  # canonical class
     box: GroundBox  # estimate frame
     agents: frozenset  # agents whose observations make up the node
-
-
-@dataclass(frozen=True)
-class LoopEdge:
-    target: tuple  # (agent_id, seq)
-    source: tuple
-    T_target_source: np.ndarray
 
 
 @dataclass(frozen=True, eq=False)
@@ -187,8 +181,7 @@ def read_inputs(store) -> ReportInputs:
     poses = slam_tables.latest_keyframe_poses(store)
     latest = store.latest_pose_revision()
     map_of = {a.agent_id: a.map_id for a in latest.agents} if latest else {}
-    edges = tuple(LoopEdge((e.target_agent, e.target_seq), (e.source_agent, e.source_seq), e.T_target_source)
-                  for e in slam_tables.loop_edges(store))
+    edges = tuple(slam_tables.loop_edges(store))
     agents_of = report_reads.agents_of_nodes(store)
     static = []
     for n in store.nodes_as_of(layer="static"):

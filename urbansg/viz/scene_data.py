@@ -19,7 +19,7 @@ import numpy as np
 from graph_store import slam_tables
 from urbansg.core.records import GraphRevisionInfo, NodeVersion
 from graph_store.scene_inputs import keyframe_pose_history
-from graph_store.scene_reads import row_to_version
+from graph_store.report_reads import all_edges, all_node_versions, loop_revisions
 from urbansg.core.errors import ValidationError
 from urbansg.core.geometry import yaw_from_quaternion
 
@@ -183,12 +183,6 @@ def _agent_poses(history: dict, until: int | None) -> tuple[AgentPoses, ...]:
     return tuple(out)
 
 
-def loop_revisions(store) -> dict[int, int]:
-    """edge id -> the pose revision that accepted it (``LoopEdgeRow`` does not carry it)."""
-    with store.read() as conn:
-        return {int(r[0]): int(r[1]) for r in conn.exec_driver_sql("SELECT edge_id, revision FROM slam_loop_edges")}
-
-
 def _loops(store, agents: tuple[AgentPoses, ...], until: int | None) -> tuple[LoopClosure, ...]:
     if until is None:
         return ()
@@ -271,35 +265,6 @@ def scene_as_of(store, as_of: int | None = None) -> SceneData:
         agents=agents, loops=_loops(store, agents, pose_rev),
         links=tuple((e.source, e.target) for e in edges if e.kind == "on"), node_positions=position)
 
-
-# -- the whole history (for the viewer) -------------------------------------------------------------
-_VERSION_COLUMNS = ("node_id, layer, kind, version, valid_from, valid_to, label, x, y, z, box_cx, box_cy, box_cz, "
-                    "box_sx, box_sy, box_sz, box_qw, box_qx, box_qy, box_qz, attributes")
-
-
-def all_node_versions(store) -> list[NodeVersion]:
-    """Every version of every node, in one read of the ``graph_node_history`` view (migration 0003).
-
-    ``Store.node_history`` per node would be one query per node (seconds for 10k nodes).
-    """
-    with store.read() as conn:
-        rows = conn.exec_driver_sql(f"SELECT {_VERSION_COLUMNS} FROM graph_node_history "
-                                    "ORDER BY node_id, version").all()
-    return [row_to_version(r) for r in rows]
-
-
-def all_edges(store) -> list[tuple]:
-    """(edge_id, source, target, kind, valid_from, valid_to, attributes) of every edge version."""
-    import json
-
-    with store.read() as conn:
-        rows = conn.exec_driver_sql("SELECT edge_id, source, target, kind, valid_from, valid_to, attributes "
-                                    "FROM graph_edges ORDER BY edge_id").all()
-    out = []
-    for r in rows:
-        attrs = r[6] if isinstance(r[6], dict) else json.loads(r[6] or "{}")
-        out.append((int(r[0]), int(r[1]), int(r[2]), r[3], int(r[4]), None if r[5] is None else int(r[5]), attrs))
-    return out
 
 
 @dataclass(frozen=True)
