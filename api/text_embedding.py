@@ -90,8 +90,12 @@ class TextEmbedder:
     """Embeds texts into unit 384-vectors; ``embed`` caches per text (labels repeat a lot)."""
 
     def __init__(self, directory: Path | None = None):
-        from safetensors.numpy import load_file
-        from tokenizers import Tokenizer
+        try:
+            from safetensors.numpy import load_file
+            from tokenizers import Tokenizer
+        except ImportError as exc:
+            raise ModelUnavailableError("the open-vocabulary text filter needs its tokenizer and weight reader: "
+                                        "pip install 'urbansg[text]'") from exc
 
         directory = directory or model_dir()
         self.config = BertConfig.read(directory / "config.json")

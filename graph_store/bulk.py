@@ -8,7 +8,6 @@ from __future__ import annotations
 import itertools
 from collections.abc import Mapping, Sequence
 
-import psycopg
 import pyarrow as pa
 import sqlalchemy as sa
 
@@ -74,6 +73,8 @@ def _check_pg_int_range(table: str, name: str, udt: str, values: Sequence) -> No
     if present and not (low <= min(present) and max(present) <= high):
         bad = next(v for v in present if not low <= v <= high)
         # what PostgreSQL itself raises for an out-of-range integer in text form (SQLSTATE 22003)
+        import psycopg  # only PostgreSQL stores come here (the [postgres] extra)
+
         raise psycopg.errors.NumericValueOutOfRange(f"value {bad} is out of range for type {udt} "
                                                     f"(column {table}.{name})")
 

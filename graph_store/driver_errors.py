@@ -3,18 +3,22 @@ rather than "the store is failing" (UNAVAILABLE: a resend may succeed)."""
 from __future__ import annotations
 
 import duckdb
-import psycopg
 import pyarrow as pa
 import sqlalchemy as sa
+
+try:  # the [postgres] extra; without it no PostgreSQL store exists to raise these
+    import psycopg
+except ImportError:  # pragma: no cover - exercised by tests/test_packaging.py in a subprocess
+    psycopg = None
 
 from urbansg.core.errors import ValidationError
 
 # Driver errors that mean "this data does not fit" (SQLSTATE class 22 and its DuckDB counterparts, values Arrow
 # cannot convert): the same data fails the same way every time.
-_DATA_ERRORS = (duckdb.DataError, psycopg.DataError, pa.ArrowInvalid, OverflowError)
+_DATA_ERRORS = (duckdb.DataError, pa.ArrowInvalid, OverflowError) + ((psycopg.DataError,) if psycopg else ())
 # Constraint violations that depend on the row alone. Unique and foreign-key violations are left out: on
 # PostgreSQL another writer may have raced this one, and a resend is then decided afresh (DUPLICATE, ...).
-_ROW_CONSTRAINTS = (psycopg.errors.CheckViolation, psycopg.errors.NotNullViolation)
+_ROW_CONSTRAINTS = (psycopg.errors.CheckViolation, psycopg.errors.NotNullViolation) if psycopg else ()
 _DUCKDB_ROW_CONSTRAINTS = ("Constraint Error: CHECK constraint", "Constraint Error: NOT NULL constraint")
 
 

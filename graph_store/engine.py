@@ -58,6 +58,10 @@ def create_store_engine(url: str, *, read_only: bool = False) -> sa.Engine:
     url = normalise_url(url)
     if url.startswith("duckdb"):
         return _duckdb_engine(url, read_only=read_only)
+    try:
+        import psycopg  # noqa: F401
+    except ImportError:
+        raise StoreError("a PostgreSQL store needs the PostgreSQL driver: pip install 'urbansg[postgres]'") from None
     return sa.create_engine(url, pool_pre_ping=True, pool_size=8, max_overflow=8)
 
 

@@ -100,3 +100,41 @@ def test_the_installed_wheel_serves_and_answers_health(wheel, tmp_path):
     finally:
         server.terminate()
         server.wait(30)
+
+
+BLOCK_EXTRAS = '''
+import importlib.abc, sys
+class Missing(importlib.abc.MetaPathFinder):  # as if installed without the [postgres], [sim] and [text] extras
+    def find_spec(self, name, path=None, target=None):
+        if name.split(".")[0] in ("psycopg", "open3d", "tokenizers", "safetensors"):
+            raise ImportError(f"No module named {name!r}")
+sys.meta_path.insert(0, Missing())
+'''
+
+
+def test_without_the_extras_duckdb_works_and_the_rest_says_what_to_install(tmp_path):
+    code = BLOCK_EXTRAS + f'''
+import numpy as np
+from graph_store import open_store
+from graph_store.migrate import upgrade_to_head
+from urbansg.core.errors import UrbansgError
+url = "duckdb:///{tmp_path / 's.duckdb'}"
+upgrade_to_head(url)
+with open_store(url) as store:
+    store.register_agent("a1")
+print("duckdb ok")
+def fails(fn):
+    try:
+        fn()
+    except UrbansgError as exc:
+        print("error:", exc)
+fails(lambda: open_store("postgresql://postgres@127.0.0.1:5432/test"))
+from urbansg.sources.spec import build_simulation
+fails(lambda: build_simulation("sim:procedural?seed=1", cameras=0))
+from api.text_embedding import TextEmbedder
+fails(lambda: TextEmbedder())
+'''
+    done = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120)
+    lines = done.stdout.splitlines()
+    assert done.returncode == 0 and lines[0] == "duckdb ok", done.stderr[-800:]
+    assert "urbansg[postgres]" in lines[1] and "urbansg[sim]" in lines[2] and "urbansg[text]" in lines[3], lines

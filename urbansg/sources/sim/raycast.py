@@ -4,7 +4,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import open3d as o3d
+
+from urbansg.core.errors import UsageError
+
+try:
+    import open3d as o3d
+except ImportError:  # the [sim] extra: a vehicle or analyst install has no simulator
+    raise UsageError("the simulator needs Open3D for ray casting: pip install 'urbansg[sim]'") from None
 
 from urbansg.sources.sim.geometry import Mesh, MeshBuilder
 from urbansg.sources.sim.world import World
