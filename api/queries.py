@@ -12,6 +12,7 @@ from urbansg.core.results import FindResult, NodeMatch, NodeQuery, QueryResult
 from urbansg.core.records import GraphEvent, NodeHistory
 from graph_store.scene_reads import current_revision
 from urbansg.core.errors import NotFoundError, ValidationError
+from urbansg.core.scene import Layer
 
 MAX_LIMIT = 100_000
 MAX_K = 10_000
@@ -59,6 +60,8 @@ def validate(query: NodeQuery) -> None:
         _finite("at_time", query.at_time)
     if not 1 <= query.limit <= MAX_LIMIT:
         raise ValidationError("limit", f"must be in 1..{MAX_LIMIT}, got {query.limit}")
+    if query.layer is not None and query.layer not in Layer.__members__.values():
+        raise ValidationError("layer", f"unknown layer {query.layer!r}: one of {', '.join(Layer)}")
 
 
 def resolve_revision(store, revision: int | None, at_time: float | None) -> int | None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 
 from urbansg.core.records import Box3, GraphEvent, NodeHistory, NodeVersion
+from urbansg.core.scene import layer_of
 from urbansg.core.results import FindResult, NodeMatch, NodeQuery, QueryResult, exact_text
 from urbansg.v1 import common_pb2, query_pb2
 
@@ -56,7 +57,7 @@ def version_of(msg: query_pb2.NodeVersion) -> NodeVersion:
         b = msg.box
         box = Box3((b.center.x, b.center.y, b.center.z), (b.size.x, b.size.y, b.size.z),
                    (b.orientation.w, b.orientation.x, b.orientation.y, b.orientation.z))
-    return NodeVersion(msg.node_id, msg.layer, msg.kind, msg.version, msg.valid_from, msg.valid_to or None,
+    return NodeVersion(msg.node_id, layer_of(msg.layer), msg.kind, msg.version, msg.valid_from, msg.valid_to or None,
                        msg.labels[0] if msg.labels else "", (msg.position.x, msg.position.y, msg.position.z), box,
                        json.loads(msg.attributes_json or "{}"))
 

@@ -8,6 +8,7 @@ import sqlalchemy as sa
 
 from urbansg.core.records import Box3, EdgeVersion, GraphDiff, GraphEvent, GraphRevisionInfo, NodeHistory, NodeVersion
 from urbansg.core.errors import NotFoundError
+from urbansg.core.scene import layer_of
 
 _NODE_SELECT = "SELECT v.*, n.layer, n.kind FROM graph_node_versions v JOIN graph_nodes n USING (node_id)"
 
@@ -30,7 +31,7 @@ def row_to_version(row) -> NodeVersion:
     if m["box_cx"] is not None:
         box = Box3((m["box_cx"], m["box_cy"], m["box_cz"]), (m["box_sx"], m["box_sy"], m["box_sz"]),
                    (m["box_qw"], m["box_qx"], m["box_qy"], m["box_qz"]))
-    return NodeVersion(m["node_id"], m["layer"], m["kind"], m["version"], m["valid_from"], m["valid_to"], m["label"],
+    return NodeVersion(m["node_id"], layer_of(m["layer"]), m["kind"], m["version"], m["valid_from"], m["valid_to"], m["label"],
                        (m["x"], m["y"], m["z"]), box, _json(m["attributes"]))
 
 

@@ -23,6 +23,7 @@ from scenegraph.fusion import FusionState, StaticObservation
 from scenegraph.labels import DYNAMIC, STATIC, canonical_label
 from scenegraph.maplayer import KeyframeInfo, MapLayerState, semantic_histogram
 from urbansg.core.records import LoopEdge
+from urbansg.core.scene import Layer, TrackAttributes, attributes_dict
 from scenegraph.roads import Intersection, IntersectionDiff, Road, RoadGraph
 from scenegraph.tracks import DynamicObservation, Track, build_tracks
 from urbansg.core.errors import InvariantError
@@ -106,10 +107,9 @@ def track_fields(t: Track) -> tuple:
     # a parked car is where it stands (median); a moving one where it was last seen
     pos = np.median(t.positions, axis=0) if parked else t.positions[-1]
     agent, instance, camera = t.key
-    attributes = {"parked": parked, "agent_id": agent, "camera": camera, "instance": int(instance),
-                  "segment": int(t.segment), "motion_m": float(t.motion_m), "n_observations": len(t.obs_ids),
-                  "first_stamp": float(t.stamps[0]), "last_stamp": float(t.stamps[-1])}
-    return t.label, tuple(float(v) for v in pos), attributes, frozenset(int(o) for o in t.obs_ids)
+    attributes = TrackAttributes(parked, agent, camera, int(instance), int(t.segment), float(t.motion_m),
+                                 len(t.obs_ids), float(t.stamps[0]), float(t.stamps[-1]))
+    return t.label, tuple(float(v) for v in pos), attributes_dict(attributes), frozenset(int(o) for o in t.obs_ids)
 
 
 def restore(store, config: SceneGraphConfig) -> BuilderState:
@@ -133,10 +133,10 @@ def restore(store, config: SceneGraphConfig) -> BuilderState:
         road_edges = inputs.current_edges(conn, ("road_from", "road_to"))
     state = BuilderState(progress, FusionState(config.fusion), applied=applied, agent_map=agent_map)
     _restore_static(state, static, members, params, static_points)
-    _restore_tracks(state, dynamic, [n for n in nodes if n.layer == "dynamic"], track_members)
-    _restore_roads(state, [n for n in nodes if n.layer == "road"], road_edges, every_intersection_id, every_road_id)
+    _restore_tracks(state, dynamic, [n for n in nodes if n.layer == Layer.DYNAMIC], track_members)
+    _restore_roads(state, [n for n in nodes if n.layer == Layer.ROAD], road_edges, every_intersection_id, every_road_id)
     state.links = {src: (eid, dst) for eid, src, dst, _ in edges}
-    _restore_map(state.map_layer, [n for n in nodes if n.layer == "map"], map_edges, loops)
+    _restore_map(state.map_layer, [n for n in nodes if n.layer == Layer.MAP], map_edges, loops)
     return state
 
 
@@ -148,7 +148,7 @@ def keyframe_infos(rows: dict) -> dict[tuple, KeyframeInfo]:
 def _restore_map(m: MapLayerState, nodes, edges, loops: list[LoopEdge]) -> None:
     key_of = {}
     for n in nodes:
-        key = (n.attributes["agent_id"], int(n.attributes["seq"]))
+        key = (n.typed.agent_id, int(n.typed.seq))
         m.node_of[key] = n.node_id
         key_of[n.node_id] = key
     for agent_id, seqs in _group_seqs(m.node_of).items():
@@ -208,18 +208,18 @@ def _restore_roads(state: BuilderState, nodes, edges, max_intersection_id: int |
     for n in sorted(nodes, key=lambda n: n.node_id):
         a = n.attributes
         state.road_fields[n.node_id] = (tuple(n.position), a)
+        t = n.typed
         if n.kind == "intersection":
-            iid = int(a["intersection_id"])
-            state.intersection_node[iid] = n.node_id
-            intersections[iid] = Intersection(iid, tuple(n.position), int(a["n_turn_points"]), tuple(a["agents"]))
+            state.intersection_node[t.intersection_id] = n.node_id
+            intersections[t.intersection_id] = Intersection(t.intersection_id, tuple(n.position), t.n_turn_points,
+                                                            t.agents)
         else:
-            road_id = a.get("road_id")
-            if road_id is None:  # written before roads had ids (schema < 0007): the next sync stores one
+            road_id = t.road_id
+            if "road_id" not in a:  # written before roads had ids (schema < 0007): the next sync stores one
                 road_id, next_road_id = next_road_id, next_road_id + 1
-            ends = tuple(None if e is None else int(e) for e in a["ends"])
             state.road_node[int(road_id)] = n.node_id
-            roads[int(road_id)] = Road(int(road_id), ends, float(a["length_m"]), np.array(a["polyline"], dtype=float),
-                                       int(a["traversals"]), tuple(a["agents"]))
+            roads[int(road_id)] = Road(int(road_id), t.ends, t.length_m, np.array(t.polyline, dtype=float),
+                                       t.traversals, t.agents)
     for eid, src, dst, kind in edges:
         state.road_edges.setdefault(src, {})[kind] = (eid, dst)
     if intersections or roads or max_intersection_id is not None or max_road_id is not None:

@@ -14,6 +14,7 @@ import bisect
 import numpy as np
 
 from scenegraph.builder_state import BuilderState, track_fields
+from urbansg.core.scene import IntersectionAttributes, Layer, RoadAttributes, StaticObjectAttributes, attributes_dict
 from urbansg.core.scenegraph_config import TrackParams
 from scenegraph.identity import FusedObject, FusionDiff
 from scenegraph.links import RoadLinker
@@ -58,10 +59,9 @@ class LazyRevision:
 
 
 def _static_fields(obj: FusedObject) -> dict:
-    return {"label": obj.label, "position": obj.position, "box": obj.box3,
-            "attributes": {"n_observations": len(obj.members), "n_keyframes": obj.n_keyframes,
-                           "confirmed": bool(obj.confirmed), "existence": float(obj.existence),
-                           "class_votes": {c: float(w) for c, w in obj.votes}}}
+    attributes = StaticObjectAttributes(len(obj.members), obj.n_keyframes, bool(obj.confirmed), float(obj.existence),
+                                        {c: float(w) for c, w in obj.votes})
+    return {"label": obj.label, "position": obj.position, "box": obj.box3, "attributes": attributes_dict(attributes)}
 
 
 def write_fusion_diff(rev: LazyRevision, diff: FusionDiff, state: BuilderState) -> set[int]:
@@ -73,7 +73,7 @@ def write_fusion_diff(rev: LazyRevision, diff: FusionDiff, state: BuilderState) 
     for e in diff.events:
         obj = diff.objects.get(e.object_id)
         if e.kind == "create":
-            node_of[e.object_id] = w.create_node("static", obj.label, **_static_fields(obj))
+            node_of[e.object_id] = w.create_node(Layer.STATIC, obj.label, **_static_fields(obj))
         elif e.kind == "update":
             w.update_node(node_of[e.object_id], **_static_fields(obj))
         elif e.kind == "retransform":
@@ -117,7 +117,7 @@ def sync_tracks(rev: LazyRevision, keys: set, tracks: list[Track], state: Builde
             continue
         label, position, attributes, members = fields
         if sk not in state.track_nodes:
-            node_id = rev.w.create_node("dynamic", label, position=position, label=label, attributes=attributes)
+            node_id = rev.w.create_node(Layer.DYNAMIC, label, position=position, label=label, attributes=attributes)
         else:
             node_id, (o_label, _, o_attributes, o_members) = state.track_nodes[sk]
             same = (o_label, o_members) == (label, members) and _same_but_motion(o_attributes, attributes)
@@ -136,16 +136,16 @@ def _same_but_motion(a: dict, b: dict) -> bool:
 
 
 def _intersection_fields(i) -> tuple:
-    return tuple(i.position), {"intersection_id": i.intersection_id, "n_turn_points": i.n_turn_points,
-                               "agents": list(i.agents)}
+    return tuple(i.position), attributes_dict(IntersectionAttributes(i.intersection_id, i.n_turn_points,
+                                                                     tuple(i.agents)))
 
 
 def _road_fields(r) -> tuple:
     line = np.asarray(r.polyline, dtype=float)
-    return (tuple(float(v) for v in line[len(line) // 2]),
-            {"road_id": int(r.road_id), "kind": r.kind, "ends": [None if e is None else int(e) for e in r.ends],
-             "length_m": float(r.length_m), "traversals": int(r.traversals), "agents": list(r.agents),
-             "polyline": line.tolist()})
+    attributes = RoadAttributes(int(r.road_id), r.kind, tuple(None if e is None else int(e) for e in r.ends),
+                                float(r.length_m), int(r.traversals), tuple(r.agents),
+                                tuple(tuple(p) for p in line.tolist()))
+    return tuple(float(v) for v in line[len(line) // 2]), attributes_dict(attributes)
 
 
 _GEOMETRY = ("polyline", "length_m")
@@ -182,7 +182,7 @@ def sync_roads(rev: LazyRevision, graph: RoadGraph, state: BuilderState) -> bool
     for iid, i in graph.intersections.items():
         position, attributes = _intersection_fields(i)
         if iid not in inode:
-            inode[iid] = rev.w.create_node("road", "intersection", position=position, label="intersection",
+            inode[iid] = rev.w.create_node(Layer.ROAD, "intersection", position=position, label="intersection",
                                        attributes=attributes)
         elif state.road_fields[inode[iid]] == (position, attributes):
             continue
@@ -198,7 +198,7 @@ def sync_roads(rev: LazyRevision, graph: RoadGraph, state: BuilderState) -> bool
         position, attributes = _road_fields(r)
         node_id = state.road_node.get(road_id)
         if node_id is None:
-            node_id = rev.w.create_node("road", "road", position=position, label="road", attributes=attributes)
+            node_id = rev.w.create_node(Layer.ROAD, "road", position=position, label="road", attributes=attributes)
             state.road_node[road_id] = node_id
         elif state.road_fields[node_id] == (position, attributes):
             continue
@@ -263,7 +263,7 @@ def sync_map(rev: LazyRevision, new_poses: dict, infos: dict, loops: list, state
             rev.w.retransform_node(m.node_of[key], position=T[:3, 3])
             continue
         position, attributes = keyframe_fields(infos[key], T)
-        m.node_of[key] = rev.w.create_node("map", "keyframe", position=position, label="keyframe",
+        m.node_of[key] = rev.w.create_node(Layer.MAP, "keyframe", position=position, label="keyframe",
                                            attributes=attributes)
         _link_odometry(rev, key, m)
     for loop in [*m.pending_loops.values(), *loops]:

@@ -30,7 +30,7 @@ class SemanticMap:
 
 def export_semantic_map(store, out: str | Path, revision: int | None = None, voxel_m: float | None = 0.2) -> SemanticMap:
     nodes = store.nodes_as_of(revision, layer="map")
-    poses = {(n.attributes["agent_id"], int(n.attributes["seq"])): pose_of_node(n.position, n.attributes)
+    poses = {(n.typed.agent_id, int(n.typed.seq)): pose_of_node(n.position, n.typed)
              for n in nodes}
     with store.read() as conn:
         rows = scene_inputs.keyframe_rows(conn, list(poses), with_scans=True)

@@ -15,6 +15,7 @@ from scipy.spatial.transform import Rotation
 
 from urbansg.core.classes import CLASS_NAMES, unpack_labels
 from urbansg.core.records import LoopEdge
+from urbansg.core.scene import KeyframeAttributes, attributes_dict
 
 KeyframeKey = tuple[str, int]  # (agent_id, seq)
 
@@ -50,16 +51,15 @@ def keyframe_fields(info: KeyframeInfo, T_world_keyframe: np.ndarray) -> tuple[t
     """(position, attributes) of a keyframe node; the orientation travels as a quaternion (x, y, z, w)."""
     qx, qy, qz, qw = Rotation.from_matrix(T_world_keyframe[:3, :3]).as_quat()
     position = tuple(float(v) for v in T_world_keyframe[:3, 3])
-    attributes = {"agent_id": info.key[0], "seq": int(info.key[1]), "stamp": float(info.stamp),
-                  "n_points": int(info.n_points), "quaternion_xyzw": [float(qx), float(qy), float(qz), float(qw)],
-                  "semantic_points": dict(info.semantic_points)}
-    return position, attributes
+    attributes = KeyframeAttributes(info.key[0], int(info.key[1]), float(info.stamp), int(info.n_points),
+                                    (float(qx), float(qy), float(qz), float(qw)), dict(info.semantic_points))
+    return position, attributes_dict(attributes)
 
 
-def pose_of_node(position, attributes: dict) -> np.ndarray:
+def pose_of_node(position, attributes: KeyframeAttributes) -> np.ndarray:
     """T_world_keyframe back from a keyframe node's position and quaternion."""
     T = np.eye(4)
-    T[:3, :3] = Rotation.from_quat(attributes["quaternion_xyzw"]).as_matrix()
+    T[:3, :3] = Rotation.from_quat(attributes.quaternion_xyzw).as_matrix()
     T[:3, 3] = position
     return T
 

@@ -25,6 +25,7 @@ import numpy as np
 
 from urbansg.core.config import load_settings, write_settings
 from urbansg.core.errors import RunFailedError, ValidationError
+from urbansg.core.scene import Layer
 from urbansg.procs import free_port, wait_healthy
 
 
@@ -378,9 +379,9 @@ def _judge_events(store, gt, sim) -> dict:
 
 def _roads(store) -> dict:
     """The road layer's roads: how many, their driven length, by kind (between intersections, dead end, ...)."""
-    roads = [n for n in store.nodes_as_of(None, layer="road") if n.kind == "road"]
-    kinds = Counter(n.attributes.get("kind", "") for n in roads)
-    return {"count": len(roads), "length_m": round(sum(float(n.attributes.get("length_m", 0.0)) for n in roads), 1),
+    roads = [n for n in store.nodes_as_of(None, layer=Layer.ROAD) if n.kind == "road"]
+    kinds = Counter(n.typed.kind for n in roads)
+    return {"count": len(roads), "length_m": round(sum(n.typed.length_m for n in roads), 1),
             "by_kind": dict(kinds)}
 
 

@@ -14,7 +14,7 @@ from scipy.spatial.transform import Rotation
 from urbansg.core.classes import CAR, CLASS_NAMES, POLE, ROAD, pack_labels
 from urbansg.core.records import AgentTransformRecord, KeyframePoseRecord, KeyframeRecord
 from graph_store.slam_tables import commit_slam_batch
-from urbansg.core.records import LoopEdge
+from urbansg.core.records import LoopEdge, NodeVersion
 from scenegraph.builder import SceneGraphBuilder
 from scenegraph.maplayer import KeyframeInfo, keyframe_fields, neighbours, pose_of_node, semantic_cloud, semantic_histogram
 from sg_store_data import ingest, pose, publish
@@ -36,7 +36,8 @@ def test_keyframe_node_round_trips_the_pose(seed):
     T[:3, :3] = Rotation.random(random_state=seed).as_matrix()
     T[:3, 3] = rng.uniform(-500, 500, 3)
     position, attributes = keyframe_fields(KeyframeInfo(("a", 3), 1.5, 10, {"car": 4}), T)
-    assert np.allclose(pose_of_node(position, attributes), T, atol=1e-9)
+    stored = NodeVersion(1, "map", "keyframe", 1, 1, None, "keyframe", position, None, attributes)
+    assert np.allclose(pose_of_node(position, stored.typed), T, atol=1e-9)
     assert (attributes["agent_id"], attributes["seq"], attributes["semantic_points"]) == ("a", 3, {"car": 4})
 
 

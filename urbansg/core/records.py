@@ -155,7 +155,7 @@ class PoseRevisionRecord:
 @dataclass(frozen=True)
 class NodeVersion:
     node_id: int
-    layer: str
+    layer: str  # a urbansg.core.scene.Layer (a str enum)
     kind: str
     version: int
     valid_from: int
@@ -163,7 +163,14 @@ class NodeVersion:
     label: str
     position: tuple[float, float, float]
     box: Box3 | None
-    attributes: dict
+    attributes: dict  # as stored (JSON); ``typed`` reads it as the kind's attribute type
+
+    @property
+    def typed(self):
+        """The attributes as the typed value of this node's kind (urbansg.core.scene), None for other kinds."""
+        from urbansg.core.scene import attributes_of
+
+        return attributes_of(self.layer, self.kind, self.attributes)
 
 
 @dataclass(frozen=True)

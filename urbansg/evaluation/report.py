@@ -25,6 +25,7 @@ import numpy as np
 from urbansg.evaluation.groundtruth import GroundTruth
 from scenegraph.boxes import GroundBox
 from urbansg.core.records import LoopEdge
+from urbansg.core.scene import Layer
 from urbansg.core.scenegraph_config import EvalParams, TrackParams
 from scenegraph.evaluate import (TRACK_FOLLOW_M, LabelledBox, TrackScores, TrackToScore, dynamic_track_scores,
                                  intersection_scores, static_object_scores)
@@ -184,17 +185,17 @@ def read_inputs(store) -> ReportInputs:
     edges = tuple(slam_tables.loop_edges(store))
     agents_of = report_reads.agents_of_nodes(store)
     static = []
-    for n in store.nodes_as_of(layer="static"):
+    for n in store.nodes_as_of(layer=Layer.STATIC):
         canonical = canonical_label(n.label)
-        if canonical is None or n.box is None or not n.attributes.get("confirmed", True):
+        if canonical is None or n.box is None or not n.typed.confirmed:
             continue  # unconfirmed candidates (scenegraph.fusion: too little evidence) are not scored
         box = GroundBox(tuple(n.box.center), tuple(n.box.size), yaw_from_quaternion(n.box.quat_wxyz))
         static.append(StaticNode(canonical.cls, box, frozenset(agents_of.get(n.node_id, ()))))
-    road = store.nodes_as_of(layer="road")
+    road = store.nodes_as_of(layer=Layer.ROAD)
     crossings = np.array([n.position[:2] for n in road if n.kind == "intersection"], float).reshape(-1, 2)
-    crossing_agents = tuple(frozenset(n.attributes.get("agents") or ()) for n in road if n.kind == "intersection")
-    dynamic = store.nodes_as_of(layer="dynamic")
-    tracks = tuple(bool(n.attributes.get("parked")) for n in dynamic)
+    crossing_agents = tuple(frozenset(n.typed.agents) for n in road if n.kind == "intersection")
+    dynamic = store.nodes_as_of(layer=Layer.DYNAMIC)
+    tracks = tuple(n.typed.parked for n in dynamic)
     kf_stamps = report_reads.keyframe_stamps(store)
     dynamic_tracks = _track_nodes(dynamic, report_reads.dynamic_members(store), poses, kf_stamps)
     events = report_reads.scene_event_counts(store)  # the map layer's keyframe nodes follow every pose change
@@ -218,7 +219,7 @@ def _track_nodes(nodes, members, poses: dict, kf_stamps: dict) -> tuple[TrackNod
     out = []
     for n in nodes:
         rows = np.array(sorted(by_node.get(n.node_id, ())), float).reshape(-1, 4)
-        out.append(TrackNode(bool(n.attributes.get("parked")), str(n.attributes.get("agent_id", "")), rows[:, 0],
+        out.append(TrackNode(n.typed.parked, n.typed.agent_id, rows[:, 0],
                              rows[:, 1:], n.node_id))
     return tuple(out)
 

@@ -366,7 +366,7 @@ def annotations_of(store, scene: SceneData, as_of: int | None = None) -> Annotat
     owner = report_reads.agents_of_nodes(store, scene.graph_revision)
     for layer in ("road",):  # intersections and roads carry the agents that drove them
         for n in store.nodes_as_of(None if as_of is None else scene.graph_revision, layer=layer):
-            owner.setdefault(int(n.node_id), set()).update(n.attributes.get("agents", ()) or ())
+            owner.setdefault(int(n.node_id), set()).update(n.typed.agents if n.typed is not None else ())
     for a in scene.agents:
         map_of.setdefault(a.agent_id, f"unplaced-{a.agent_id}")
     groups: dict[str, list[str]] = {}

@@ -211,20 +211,20 @@ def _statics(nodes: list[NodeVersion]) -> StaticObjects:
                          np.array([n.position[:2] for n in nodes], dtype=np.float64).reshape(-1, 2),
                          tuple(n.kind for n in nodes), np.array(size, dtype=np.float64).reshape(-1, 3),
                          np.array(yaw, dtype=np.float64),
-                         np.array([n.attributes.get("confirmed", True) is not False for n in nodes], dtype=bool))
+                         np.array([n.typed.confirmed is not False for n in nodes], dtype=bool))
 
 
 def _tracks(nodes: list[NodeVersion]) -> Tracks:
     return Tracks(np.array([n.node_id for n in nodes], dtype=np.int64),
                   np.array([n.position[:2] for n in nodes], dtype=np.float64).reshape(-1, 2),
                   tuple(n.kind for n in nodes),
-                  np.array([bool(n.attributes.get("parked", False)) for n in nodes], dtype=bool),
-                  tuple(str(n.attributes.get("agent_id", "")) for n in nodes))
+                  np.array([bool(n.typed.parked) for n in nodes], dtype=bool),
+                  tuple(str(n.typed.agent_id) for n in nodes))
 
 
 def road_polyline(node: NodeVersion, ends: tuple, position: dict) -> np.ndarray:
     """The stored polyline, else the straight line between the road's end intersections."""
-    line = node.attributes.get("polyline")
+    line = node.typed.polyline
     if line:
         return np.asarray(line, dtype=np.float64)[:, :2]
     pts = [position[e] for e in ends if e in position]
@@ -260,7 +260,7 @@ def scene_as_of(store, as_of: int | None = None) -> SceneData:
         graph_revision=revision, current_revision=current, pose_revision=pose_rev,
         intersections=_points(by_layer.get("intersection", [])), roads=roads,
         statics=_statics(by_layer.get("static", [])), tracks=_tracks(by_layer.get("dynamic", [])),
-        map_keyframes=_points(by_layer.get("map", []), lambda n: str(n.attributes.get("agent_id", ""))),
+        map_keyframes=_points(by_layer.get("map", []), lambda n: str(n.typed.agent_id) if n.typed is not None else ""),
         other=_points(by_layer.get("other", []), lambda n: f"{n.layer}/{n.kind}"),
         agents=agents, loops=_loops(store, agents, pose_rev),
         links=tuple((e.source, e.target) for e in edges if e.kind == "on"), node_positions=position)
