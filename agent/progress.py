@@ -29,18 +29,21 @@ class RunProgress:
 
     def update(self, summary) -> None:
         if self._bar is not None:
-            self._bar.update(self._task, completed=summary.frames,
-                             counts=f"kf {summary.keyframes}  fail {summary.odometry_failures}  "
-                                    f"static {summary.static_observations}  dyn {summary.dynamic_observations}")
+            self._show(summary)
         if self.status_file is not None and time.monotonic() - self._written >= self.every_s:
             self._write(summary, done=False)
 
     def close(self, summary) -> None:
         if self._bar is not None:
-            self.update(summary)
+            self._show(summary)
             self._bar.stop()
         if self.status_file is not None:
             self._write(summary, done=True)
+
+    def _show(self, summary) -> None:
+        self._bar.update(self._task, completed=summary.frames,
+                         counts=f"kf {summary.keyframes}  fail {summary.odometry_failures}  "
+                                f"static {summary.static_observations}  dyn {summary.dynamic_observations}")
 
     def _write(self, summary, done: bool) -> None:
         self._written = time.monotonic()

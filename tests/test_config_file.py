@@ -68,8 +68,12 @@ def test_a_bad_file_is_a_config_error_naming_the_setting(tmp_path, monkeypatch, 
 
 def test_the_defaults_ignore_file_and_environment(config_file, monkeypatch):
     monkeypatch.setenv("URBANSG_SLAM__SC_THRESHOLD", "0.25")
-    assert default_settings().model_dump() == Settings.model_construct().model_dump()
-    assert default_settings().slam.sc_threshold == 0.35 and default_settings().db == "duckdb:///urbansg.duckdb"
+    defaults = default_settings().model_dump()
+    assert load_settings().slam.sc_threshold == 0.25 and defaults["slam"]["sc_threshold"] == 0.35
+    monkeypatch.delenv("URBANSG_CONFIG")
+    monkeypatch.delenv("URBANSG_SLAM__SC_THRESHOLD")
+    monkeypatch.delenv("URBANSG_DATA", raising=False)
+    assert defaults == Settings().model_dump()  # what reading no file and no variable gives
 
 
 def _cli(*args, env=None):

@@ -47,13 +47,12 @@ def _grpc_message(exc) -> str | None:
 
 
 def _database_message(exc) -> str | None:
-    sa = sys.modules.get("sqlalchemy")
-    if sa is not None and isinstance(exc, (sa.exc.OperationalError, sa.exc.InterfaceError)):
+    sa, psycopg = sys.modules.get("sqlalchemy"), sys.modules.get("psycopg")
+    unreachable = ((sa.exc.OperationalError, sa.exc.InterfaceError) if sa else ()) + \
+        ((psycopg.OperationalError,) if psycopg else ())
+    if unreachable and isinstance(exc, unreachable):
         return (f"cannot reach the database ({_first_line(exc)}): check --db / URBANSG_DB and that the database "
                 f"server runs")
-    psycopg = sys.modules.get("psycopg")
-    if psycopg is not None and isinstance(exc, psycopg.OperationalError):
-        return f"cannot reach the database ({_first_line(exc)}): check --db / URBANSG_DB and that the server runs"
     return None
 
 

@@ -127,8 +127,7 @@ def load_settings(**overrides) -> Settings:
 
 def default_settings() -> Settings:
     """The defaults alone: no file, no environment."""
-    return Settings.model_construct(**{name: f.get_default(call_default_factory=True)
-                                       for name, f in Settings.model_fields.items()})
+    return Settings.model_construct()  # every field at its default; no source is read
 
 
 def _config_problem(exc) -> str:

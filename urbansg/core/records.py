@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import enum
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
@@ -165,7 +166,7 @@ class NodeVersion:
     box: Box3 | None
     attributes: dict  # as stored (JSON); ``typed`` reads it as the kind's attribute type
 
-    @property
+    @cached_property  # a frozen dataclass: cached_property writes the instance __dict__ directly
     def typed(self):
         """The attributes as the typed value of this node's kind (urbansg.core.scene), None for other kinds."""
         from urbansg.core.scene import attributes_of

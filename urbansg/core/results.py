@@ -12,7 +12,6 @@ import json
 import math
 from dataclasses import dataclass
 from datetime import date, datetime, time
-from decimal import Decimal
 
 from urbansg.core.errors import UsageError
 from urbansg.core.records import NodeVersion
@@ -86,7 +85,7 @@ class FindResult:
 def is_stamp_column(name: str) -> bool:
     """Columns holding times (Unix seconds): the table view prints them exactly, like CSV and JSON."""
     n = name.lower()
-    return n in ("stamp", "t", "time", "timestamp") or n.endswith(("_stamp", "_at", "_time", "_s_since_epoch")) \
+    return n in ("stamp", "t", "time", "timestamp") or n.endswith(("_stamp", "_at", "_time")) \
         or n.startswith(("stamp_", "time_"))
 
 
@@ -108,19 +107,14 @@ def exact_text(value) -> str:
 
 
 def _json_value(value):
+    """JSON's own types as they are (finite floats exact), geometry as GeoJSON, everything else as exact text."""
     if isinstance(value, Geometry):
         return value.geojson
-    if isinstance(value, float):
-        return value if math.isfinite(value) else exact_text(value)
-    if isinstance(value, (bytes, bytearray, memoryview)):
-        return bytes(value).hex()
-    if isinstance(value, (datetime, date, time)):
-        return value.isoformat()
-    if isinstance(value, Decimal):
-        return str(value)
-    if isinstance(value, (str, int, bool, list, dict)) or value is None:
+    if isinstance(value, float) and not math.isfinite(value):
+        return exact_text(value)
+    if isinstance(value, (str, int, float, bool, list, dict)) or value is None:
         return value
-    return str(value)
+    return exact_text(value)
 
 
 def _table_text(value, exact: bool) -> str:
