@@ -71,6 +71,7 @@ class SlamEngine:
             if config.join_confirmations > 0 else config
         # joins verified but not yet confirmed: the keyframes that confirm them may still be on their way
         self._pending_joins: list[_PendingJoin] = []
+        self._ambiguous: set[int] = set()  # keyframes whose matches supported two contradicting joins
 
     # -- public ----------------------------------------------------------------------------
     def add_keyframe(self, agent_id: str, seq: int, arrival: int, T_odom_keyframe: np.ndarray, desc: np.ndarray,
@@ -216,6 +217,8 @@ class SlamEngine:
             if self._plausible(key, cand.key):
                 yaw = sc.yaw_of_shift(cand.shift, self.params)
                 joining = self.maps.map_of(self.nodes[cand.key][0]) != self.maps.map_of(agent_id)
+                if joining and {cand.key, key} & self._ambiguous:
+                    break
                 # A street looks alike from both ends: a view driven the other way often has its best
                 # column shift half a turn off, so the half turn is the second hypothesis.
                 for turn in (0.0, np.pi) if cfg.verify_half_turn else (0.0,):
@@ -224,16 +227,29 @@ class SlamEngine:
                     if edge is None:
                         continue
                     if not joining:
+                        if self._turned_from_estimate(cand.key, key, edge):
+                            continue
                         return [edge]
-                    confirmations, refused = self._confirm_join(arrival, cand.key, key, edge.T_target_source)
+                    pending = _PendingJoin(edge, cand.key, key)
+                    confirmations, refused = self._confirm_join(arrival, pending, upto=key + 1,
+                                                                query_keys=self._spaced(agent_id, key, True),
+                                                                target_keys=self._spaced(self.nodes[cand.key][0], cand.key,
+                                                                                         False))
                     if not refused and len(confirmations) >= self._join_config.join_confirmations:
-                        return [edge, *confirmations]
+                        if not self._contradicted(pending):
+                            return [edge, *confirmations]
+                        refused = True
                     if not refused:  # confirmations found so far count; the rest may still be on their way
-                        self._pending_joins = [*self._pending_joins[-(MAX_PENDING_JOINS - 1):],
-                                               _PendingJoin(edge, cand.key, key, agent.travel + cfg.join_pending_m,
-                                                            tuple(confirmations))]
+                        pending.confirmations = tuple(confirmations)
+                        self._pending_joins = [*self._pending_joins[-(MAX_PENDING_JOINS - 1):], pending]
                 break  # one candidate per keyframe and kind bounds the worker's cost
         return self._proximity(agent_id, key, arrival, scan)
+
+    def _turned_from_estimate(self, target: int, source: int, edge: LoopEdge) -> bool:
+        """A loop within one map whose rotation is far from the map's own estimate: the wrong half turn of a
+        street that looks alike from both ends (heading drift within a map is a few degrees per km)."""
+        T_estimate = np.linalg.inv(self.graph.pose(target)) @ self.graph.pose(source)
+        return np.degrees(pose_error(T_estimate, edge.T_target_source)[1]) > self.config.same_map_max_rotation
 
     def _plausible(self, key: int, cand: int) -> bool:
         """Own-trajectory candidates need travel between them; same-map ones must be near the estimate."""
@@ -280,72 +296,106 @@ class SlamEngine:
                         verdict.inlier_ratio)
 
     def _retry_pending_joins(self, agent_id: str, key: int, arrival: int) -> list[LoopEdge]:
-        """A join that waited for confirmation is tried again as the query agent's next keyframes arrive (the
-        sequence after the candidate), until it drove ``join_pending_m`` further.
+        """A join that waited for confirmation is tried again when a keyframe of either of its two agents arrives
+        that lies ahead of its pair along that agent's sequence (within ``join_pending_m`` of travel): the
+        counterparts of a head-on meeting may reach the worker after the join was found, from either agent, so
+        the pairs tried do not depend on which agent's keyframes arrived first. A pair is tried once.
         Applied edges carry this arrival, so a restart replays them where they were applied."""
+        cfg = self._join_config
         for pending in list(self._pending_joins):
-            (target_agent, _), (source_agent, _) = self.nodes[pending.target], self.nodes[pending.source]
-            if (self.maps.map_of(target_agent) == self.maps.map_of(source_agent)
-                    or self.agents[source_agent].travel > pending.expires_travel):
+            target_agent, source_agent = self.nodes[pending.target][0], self.nodes[pending.source][0]
+            ahead = {a: self.travel[key] - self.travel[k] for a, k in
+                     ((target_agent, pending.target), (source_agent, pending.source)) if a == agent_id}
+            behind_both = all(self.agents[a].travel - self.travel[k] > cfg.join_pending_m
+                              for a, k in ((target_agent, pending.target), (source_agent, pending.source)))
+            if self.maps.map_of(target_agent) == self.maps.map_of(source_agent) or behind_both:
                 self._pending_joins.remove(pending)
                 continue
-            if agent_id != source_agent:
+            if not ahead or not cfg.join_confirm_spacing <= ahead[agent_id] <= cfg.join_pending_m:
                 continue
-            edges, refused = self._confirm_join(arrival, pending.target, pending.source, pending.edge.T_target_source,
-                                                upto=key + 1, either_side=True, have=pending.confirmations)
+            is_source = agent_id == source_agent
+            edges, refused = self._confirm_join(arrival, pending, upto=key + 1,
+                                                query_keys=[key] if is_source else [],
+                                                target_keys=[] if is_source else [key])
             if refused:
                 self._pending_joins.remove(pending)
                 continue
-            confirmations = (*pending.confirmations, *edges)
-            if len(confirmations) >= self._join_config.join_confirmations:
+            pending.confirmations = (*pending.confirmations, *edges)
+            if len(pending.confirmations) >= cfg.join_confirmations:
                 self._pending_joins.remove(pending)
-                return [replace(e, query_arrival=arrival) for e in (pending.edge, *confirmations)]
-            pending.confirmations = confirmations
+                if self._contradicted(pending):
+                    continue
+                return [replace(e, query_arrival=arrival) for e in (pending.edge, *pending.confirmations)]
         return []
 
-    def _confirm_join(self, arrival: int, target: int, source: int, T_target_source: np.ndarray,
-                      upto: int | None = None, either_side: bool = False,
-                      have: tuple[LoopEdge, ...] = ()) -> tuple[list[LoopEdge], bool]:
-        """Sequence consistency of a loop that would join two maps: ``join_confirmations`` more keyframes
-        (``join_confirm_spacing`` apart) must also verify across the two maps at the transform this loop implies.
-        Candidates: the query agent's earlier keyframes against the target map, and the target agent's keyframes
-        on either side of the target against the query's map (where the agents part at a junction, one turned
-        and the other drove on, only one side has a counterpart). Returns (the confirming loop edges found, refused):
-        the edges are applied after the joining one once there are enough (kind "proximity": each pairs a keyframe
-        with the other map's keyframe nearest its predicted pose); ``have``: confirmations an earlier try found
-        (their pairs are not tried again, and they count towards the number needed); refused: a pair verified
-        somewhere else than the join predicts, evidence against it. A wrong place that happens to align (a repetitive street, a view
-        matched the wrong way round) does not line up along the sequence; loops within a map are checked by
-        the optimiser's robust kernel instead. Stateless, so a replay rebuilds the same graph."""
+    def _confirm_join(self, arrival: int, pending: "_PendingJoin", upto: int, query_keys: list[int],
+                      target_keys: list[int]) -> tuple[list[LoopEdge], bool]:
+        """Sequence consistency of a loop that would join two maps: ``join_confirmations`` more keyframe pairs
+        (``join_confirm_spacing`` apart along each agent) must also verify across the two maps at the transform
+        this loop implies. Each of ``query_keys`` (the query agent's keyframes) is paired with the target map's
+        keyframes nearest its predicted pose (``join_confirm_neighbours``: head-on views overlap little, and the
+        nearest keyframe is not always the one that registers), each of ``target_keys`` (the target agent's) with
+        the query map's nearest, among the first ``upto`` nodes. Where the agents part at a junction (one turned, the other drove
+        on) only one side has a counterpart. Returns (the confirming loop edges found, refused): the edges are
+        applied after the joining one once there are enough (kind "proximity"); pairs the join tried before are
+        not tried again and the confirmations found before count; refused: a pair verified somewhere else than
+        the join predicts, evidence against it. A wrong place that happens to align (a repetitive street, a view
+        matched the wrong way round) does not line up along the sequence; loops within a map are checked by the
+        optimiser's robust kernel instead. Stateless but for the pairs tried, so a replay rebuilds the same graph."""
         cfg = self._join_config
-        agent_id, target_agent = self.nodes[source][0], self.nodes[target][0]
-        map_t, map_s = self.maps.map_of(target_agent), self.maps.map_of(agent_id)
+        target, source = pending.target, pending.source
+        map_t, map_s = self.maps.map_of(self.nodes[target][0]), self.maps.map_of(self.nodes[source][0])
         if cfg.join_confirmations <= 0 or map_t == map_s:
             return [], False
-        D = self.graph.pose(target) @ T_target_source @ np.linalg.inv(self.graph.pose(source))  # source map -> target map
+        D = self.graph.pose(target) @ pending.edge.T_target_source @ np.linalg.inv(self.graph.pose(source))  # source map -> target map
         D_inv = np.linalg.inv(D)
-        upto = source if upto is None else upto  # nodes that exist when the join is (re)tried
-        # a retry looks only forward along the query agent (the sequence that came after the candidate): more
-        # chances over both agents' neighbourhoods would let a wrong alignment of a symmetric street confirm
-        query_side = (self._spaced(agent_id, source, backwards_only=True, n=2 * cfg.join_confirmations)
-                      if not either_side else self._after(agent_id, source, n=2 * cfg.join_confirmations))
-        pairs = [(self._nearest_in(map_t, D @ self.graph.pose(k), upto), k) for k in query_side]
-        if not either_side:
-            pairs += [(n, self._nearest_in(map_s, D_inv @ self.graph.pose(n), upto))
-                      for n in self._spaced(target_agent, target, backwards_only=False, n=2 * cfg.join_confirmations)]
-        done = {(self.key_of[(e.target_agent, e.target_seq)], self.key_of[(e.source_agent, e.source_seq)]) for e in have}
-        pairs = list(dict.fromkeys((t, s) for t, s in pairs if t is not None and s is not None
-                                   and (t, s) != (target, source) and (t, s) not in done))
+        pairs = [(n, k) for k in query_keys for n in self._nearest_in(map_t, D @ self.graph.pose(k), upto)]
+        pairs += [(n, k) for n in target_keys for k in self._nearest_in(map_s, D_inv @ self.graph.pose(n), upto)]
+        pairs = [p for p in dict.fromkeys(pairs) if p not in pending.tried]
         t0 = time.perf_counter()
         try:
-            return self._confirm_pairs(arrival, pairs, D, cfg.join_confirmations - len(have))
+            return self._confirm_pairs(arrival, pending, pairs, D)
         finally:
             self.timings.verification += time.perf_counter() - t0
 
-    def _spaced(self, agent_id: str, key: int, backwards_only: bool, n: int) -> list[int]:
-        """Up to ``n`` keyframes of one agent nearest ``key`` in travel, each ``join_confirm_spacing`` from ``key``
-        and from one another: only earlier ones, or on either side."""
+    def _contradicted(self, pending: "_PendingJoin") -> bool:
+        """Whether another join waiting between the same two maps was verified somewhere else than this one
+        predicts. A street can look alike turned by half a turn about the point midway between two agents
+        meeting head-on: that wrong alignment lines up along both sequences as well as the true one does,
+        and both are verified near each other; a join is applied only where no other evidence disagrees
+        (the agents drive on, out of the symmetric stretch, and a later join has no rival). A conflict drops every
+        join waiting between the two maps, and their keyframes no longer join maps."""
         cfg = self._join_config
+        target, source = pending.target, pending.source
+        map_t, map_s = self.maps.map_of(self.nodes[target][0]), self.maps.map_of(self.nodes[source][0])
+        D = self.graph.pose(target) @ pending.edge.T_target_source @ np.linalg.inv(self.graph.pose(source))
+        rivals = []
+        for other in self._pending_joins:
+            if other is pending:
+                continue
+            other_t = self.maps.map_of(self.nodes[other.target][0])
+            other_s = self.maps.map_of(self.nodes[other.source][0])
+            if {other_t, other_s} != {map_t, map_s}:
+                continue
+            D_other = D if other_t == map_t else np.linalg.inv(D)
+            predicted = np.linalg.inv(self.graph.pose(other.target)) @ D_other @ self.graph.pose(other.source)
+            t_err, r_err = pose_error(predicted, other.edge.T_target_source)
+            if t_err > cfg.join_confirm_t or np.degrees(r_err) > cfg.join_confirm_r:
+                rivals.append(other)
+        if rivals:  # no join between these maps may later use the views that supported either side: ambiguous
+            between = [p for p in self._pending_joins if p is pending or
+                       {self.maps.map_of(self.nodes[k][0]) for k in (p.target, p.source)} == {map_t, map_s}]
+            for join in (pending, *between):
+                self._ambiguous.update((join.target, join.source))
+                self._ambiguous.update(self.key_of[k] for e in join.confirmations for k in (e.target, e.source))
+            self._pending_joins = [p for p in self._pending_joins if p not in between]
+        return bool(rivals)
+
+    def _spaced(self, agent_id: str, key: int, backwards_only: bool, n: int | None = None) -> list[int]:
+        """Up to ``n`` keyframes of one agent nearest ``key`` in travel, each ``join_confirm_spacing`` from ``key``
+        and from one another: only earlier ones, or on either side (``n``: twice the confirmations needed)."""
+        cfg = self._join_config
+        n = 2 * cfg.join_confirmations if n is None else n
         keys = [k for k in self.agents[agent_id].keys if k != key and (k < key or not backwards_only)]
         keys.sort(key=lambda k: abs(self.travel[k] - self.travel[key]))
         chosen: list[int] = []
@@ -356,35 +406,33 @@ class SlamEngine:
                     break
         return chosen
 
-    def _after(self, agent_id: str, key: int, n: int) -> list[int]:
-        """Up to ``n`` later keyframes of one agent, each ``join_confirm_spacing`` of travel beyond the last."""
-        chosen, last = [], self.travel[key]
-        for k in self.agents[agent_id].keys:
-            if k > key and self.travel[k] - last >= self._join_config.join_confirm_spacing:
-                chosen.append(k)
-                last = self.travel[k]
-                if len(chosen) == n:
-                    break
-        return chosen
-
-    def _nearest_in(self, map_id: str, predicted: np.ndarray, before: int) -> int | None:
-        """The keyframe of ``map_id`` (among the first ``before`` nodes) nearest a predicted pose, if close enough."""
+    def _nearest_in(self, map_id: str, predicted: np.ndarray, before: int) -> list[int]:
+        """The keyframes of ``map_id`` (among the first ``before`` nodes) nearest a predicted pose, nearest first:
+        ``join_confirm_neighbours`` of them, those within ``join_confirm_max_dist``."""
+        n = self._join_config.join_confirm_neighbours
         members = [self.agents[a].index for a in self.maps.agents_in(map_id)]
         candidates = np.flatnonzero(np.isin(self._node_agent.view[:before], members))
-        if len(candidates) == 0:
-            return None
         dist = np.linalg.norm(self._positions[candidates] - predicted[:3, 3][None], axis=1)
-        return None if dist.min() > self._join_config.join_confirm_max_dist else int(candidates[int(dist.argmin())])
+        order = np.argsort(dist, kind="stable")[:n]
+        return [int(candidates[i]) for i in order if dist[i] <= self._join_config.join_confirm_max_dist]
 
-    def _confirm_pairs(self, arrival: int, pairs: list, D: np.ndarray, needed: int) -> tuple[list[LoopEdge], bool]:
-        """Verify (target-map node, source-map node) pairs from the transform D implies until ``needed`` agree:
-        (the agreeing edges, refused). A pair that verifies somewhere else refuses the join (evidence against
-        it); one that does not verify at all (occlusion, a view the other way round) only fails to confirm."""
+    def _confirm_pairs(self, arrival: int, pending: "_PendingJoin", pairs: list, D: np.ndarray) -> tuple[list[LoopEdge], bool]:
+        """Verify (target-map node, source-map node) pairs from the transform D implies until the join has its
+        confirmations: (the agreeing edges, refused). A pair that verifies somewhere else refuses the join
+        (evidence against it); one that does not verify at all (occlusion, a view the other way round) only fails
+        to confirm. A confirmation is another pair of views: each of its keyframes ``join_confirm_spacing`` of
+        travel from its agent's keyframes already in the join (a symmetric street aligned the wrong way round
+        matches a view and its neighbours again and again, but does not line up along the sequence)."""
         cfg = self._join_config
+        used = [pending.target, pending.source,
+                *(self.key_of[k] for e in pending.confirmations for k in (e.target, e.source))]
         edges: list[LoopEdge] = []
         for t, s in pairs:
-            if len(edges) == needed:
+            if len(pending.confirmations) + len(edges) == cfg.join_confirmations:
                 break
+            if not self._independent((t, s), used) or {t, s} & self._ambiguous:
+                continue
+            pending.tried.add((t, s))
             T_init = np.linalg.inv(self.graph.pose(t)) @ D @ self.graph.pose(s)
             self.verifications += 1
             verdict = verify_loop(self._scan(t), self._scan(s), T_init, cfg)
@@ -396,7 +444,13 @@ class SlamEngine:
             (ta, ts), (sa, ss) = self.nodes[t], self.nodes[s]
             edges.append(LoopEdge(arrival, ta, ts, sa, ss, verdict.T_target_source, "proximity", float("nan"),
                                   verdict.fitness, verdict.inlier_ratio))
+            used += [t, s]
         return edges, False
+
+    def _independent(self, pair: tuple[int, int], used: list[int]) -> bool:
+        spacing = self._join_config.join_confirm_spacing
+        return all(self.nodes[k][0] != self.nodes[u][0] or abs(self.travel[k] - self.travel[u]) >= spacing
+                   for k in pair for u in used)
 
     # -- scans -------------------------------------------------------------------------------
     def _cache_scan(self, key: int, scan: PreparedScan) -> None:
@@ -446,13 +500,13 @@ class _Column:
 MAX_PENDING_JOINS = 4  # each retry costs verifications; the newest candidates are kept
 
 
-@dataclass
+@dataclass(eq=False)  # identity: two waiting joins are never the same one
 class _PendingJoin:
     edge: LoopEdge  # verified, waiting for its confirmations
     target: int
     source: int
-    expires_travel: float  # the query agent's travel after which it is dropped
-    confirmations: tuple = ()  # confirming edges found so far (they count; their pairs are not tried again)
+    confirmations: tuple = ()  # confirming edges found so far (they count)
+    tried: set = field(default_factory=set)  # (target-map node, source-map node) pairs verified for this join
 
 
 def _with_joined(edge: LoopEdge, joined: bool) -> LoopEdge:

@@ -19,6 +19,7 @@ class SlamConfig(BaseModel):
     sc_threshold: float = Field(0.35, description="column-shift distance below which a candidate is verified")
     sc_min_travel_same_agent: float = Field(100.0, description="own-trajectory candidates must be this far back (m)")
     sc_same_map_max_dist: float = Field(50.0, description="a candidate in the query's own map must be this close (m)")
+    same_map_max_rotation: float = Field(30.0, description="a Scan Context loop within one map whose rotation differs from the map's estimate by more than this (deg) is rejected")
     ring_key_search: str = Field("faiss", description="'faiss' (IndexFlatL2) or 'brute' (numpy, for tests)")
 
     # -- proximity candidates within a joined map -----------------------------------------------
@@ -41,7 +42,8 @@ class SlamConfig(BaseModel):
     join_confirm_spacing: float = Field(6.0, description="travel (m) between the keyframes that confirm a map join")
     join_confirm_t: float = Field(1.0, description="a confirming match must land within this (m) of the joining loop's prediction")
     join_confirm_r: float = Field(2.0, description="... and within this (deg)")
-    join_pending_m: float = Field(30.0, description="a verified, unconfirmed join is retried as keyframes arrive until the query agent drove this much further (m)")
+    join_pending_m: float = Field(30.0, description="a verified, unconfirmed join is retried as either agent's keyframes arrive, up to this much travel (m) past its pair")
+    join_confirm_neighbours: int = Field(2, ge=1, description="a confirming keyframe is tried against this many keyframes of the other map nearest its predicted pose")
     join_confirm_max_dist: float = Field(10.0, description="a confirming keyframe's predicted position must be this close (m) to a keyframe of the other map")
     verify_threads: int = Field(1, description="small_gicp alignment threads (1 keeps results bit-for-bit reproducible)")
     verify_max_iterations: int = Field(20, description="GICP iterations per stage (wrong places rarely converge)")

@@ -128,3 +128,12 @@ def write_keyframes(store, records) -> None:
         store.register_agent(agent)
     for start in range(0, len(records), 64):
         store.write_ingest(list(records[start:start + 64]))
+
+
+def lagged_order(records, seed: int, max_lag_s: float) -> list:
+    """Keyframe records in another arrival order: each agent's delayed by its own random lag (0 .. ``max_lag_s``
+    seconds, seeded), so each agent's own order is kept and only the interleaving of the agents changes (agents
+    upload over links of different delay). Works on anything with ``agent_id``, ``seq`` and ``stamp``."""
+    rng = np.random.default_rng(seed)
+    lag = {a: float(rng.uniform(0.0, max_lag_s)) for a in sorted({r.agent_id for r in records})}
+    return sorted(records, key=lambda r: (r.stamp + lag[r.agent_id], r.agent_id, r.seq))
