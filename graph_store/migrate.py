@@ -6,21 +6,13 @@ from pathlib import Path
 import sqlalchemy as sa
 from alembic import command
 from alembic.config import Config
-from alembic.ddl.impl import DefaultImpl
 from alembic.runtime.migration import MigrationContext
 from alembic.script import ScriptDirectory
 
-import migrations
+import migrations  # the scripts' location; importing it registers Alembic's DuckDB implementation
 from graph_store.engine import create_store_engine, normalise_url
 from urbansg.core.errors import SchemaVersionError
 
-
-
-class DuckDBImpl(DefaultImpl):
-    """Alembic has no DuckDB dialect of its own (registered by subclassing); DuckDB's DDL is transactional."""
-
-    __dialect__ = "duckdb"
-    transactional_ddl = True
 
 
 SCRIPT_LOCATION = str(Path(migrations.__file__).resolve().parent)

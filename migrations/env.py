@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from alembic import context
 
-import graph_store.migrate  # noqa: F401  (registers Alembic's DuckDB implementation)
+import migrations  # noqa: F401  (registers Alembic's DuckDB implementation)
 
 
 def run_migrations_online() -> None:

@@ -47,6 +47,13 @@ def test_the_algorithms_load_no_wire_no_sql_and_no_store():
     assert loaded.stdout.strip() == "[]", loaded.stdout
 
 
+def test_the_migrations_import_nothing_of_the_store():
+    """The store runs the migration scripts; the scripts (and Alembic's env) must not import the store back."""
+    found = {(path.relative_to(REPO).as_posix(), m) for path in (REPO / "migrations").rglob("*.py")
+             for m in _imports(path) if m.split(".")[0] in PROJECT - {"migrations"}}
+    assert not found, sorted(found)
+
+
 def test_sql_stays_in_the_store_except_the_known_debts():
     """No module outside graph_store/ imports a database library or runs SQL on a store connection (the demo's
     figures go through the public read-only Sql call, like any analyst's)."""
