@@ -14,6 +14,7 @@ import sqlalchemy as sa
 
 from graph_store.bulk import bulk_insert
 from graph_store.store import insert_pose_revision
+from graph_store.worker_lock import check_lease
 from graph_store.columns import POSE_FIELDS, pose_columns, pose_from_row
 from urbansg.core.records import AgentTransformRecord, KeyframePoseRecord, LoopEdge
 
@@ -29,8 +30,11 @@ class SlamKeyframeRow:
 
 def commit_slam_batch(store, cause: str, agents: Sequence[AgentTransformRecord],
                       keyframes: Sequence[KeyframePoseRecord], diagnostics: dict,
-                      consumed: Sequence[SlamKeyframeRow], edges: Sequence[LoopEdge]) -> int:
+                      consumed: Sequence[SlamKeyframeRow], edges: Sequence[LoopEdge], lease=None) -> int:
+    """One revision and the rows it consumed, in one transaction; refused (StaleLeaseError, nothing written)
+    when ``lease`` (graph_store.worker_lock.Lease) is no longer the SLAM role's current one."""
     with store.write() as conn:
+        check_lease(conn, lease)
         revision = insert_pose_revision(conn, cause, agents, keyframes, diagnostics)
         bulk_insert(conn, "slam_keyframes", {
             "arrival": [r.arrival for r in consumed], "node_key": [r.node_key for r in consumed],

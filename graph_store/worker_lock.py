@@ -1,9 +1,13 @@
-"""One SLAM worker and one scene-graph builder per store at a time.
+"""One SLAM worker and one scene-graph builder per store at a time: the elected leader of its role.
 
 Two workers of one role on one store would each publish revisions from their own state and interleave them.
 PostgreSQL: a session-level advisory lock on a fixed key per role, held on a dedicated connection for the
-worker's lifetime (the server drops it when that connection or its process dies). DuckDB: only one process can
-open the file anyway, so a process-wide registry (keyed by the database file) covers the rest.
+worker's lifetime (the server drops it when that connection or its process dies, and a waiting standby takes
+it). DuckDB: only one process can open the file anyway, so a process-wide registry (keyed by the database file)
+covers the rest. Taking the lock also takes a **lease**: the role's epoch in ``worker_leases`` grows by one, and
+the worker's revisions are written only while it still holds that epoch (:func:`check_lease`, inside the
+revision's transaction). A leader whose lock connection dropped without it noticing is fenced off the moment a
+standby takes over: its next revision is refused (StaleLeaseError) and nothing of it is written.
 """
 from __future__ import annotations
 
@@ -19,7 +23,9 @@ from typing import Iterator
 import sqlalchemy as sa
 
 from graph_store.engine import duckdb_path
-from urbansg.core.errors import WorkerLockedError
+from dataclasses import dataclass
+
+from urbansg.core.errors import StaleLeaseError, WorkerLockedError
 
 log = logging.getLogger(__name__)
 
@@ -102,24 +108,63 @@ class _ProcessLock:
             _held_in_process.pop(self.key, None)
 
 
+@dataclass(frozen=True)
+class Lease:
+    """The role's epoch this worker took with its lock: what its revisions are fenced by."""
+    role: str
+    epoch: int
+    holder: str
+
+
 @contextmanager
 def worker_lock(store, role: str, *, wait: bool = False, stop: threading.Event | None = None,
-                poll_s: float = 1.0) -> Iterator[bool]:
+                poll_s: float = 1.0) -> Iterator[Lease | None]:
     """Hold the store's lock for ``role`` ('slam' | 'scenegraph') over the body.
 
-    Taken: yields True. Held by another worker: raises WorkerLockedError at once, or with ``wait`` polls
-    every ``poll_s`` until it is free (yields True) or ``stop`` is set (yields False: do not run).
+    Taken: yields the new Lease. Held by another worker: raises WorkerLockedError at once, or with ``wait`` polls
+    every ``poll_s`` until it is free (yields the Lease) or ``stop`` is set (yields None: do not run).
     """
     lock = _PostgresLock(store, role) if store.dialect == "postgresql" else _ProcessLock(store, role)
     what = ROLES[role]
     if not _acquire(lock, role, wait, stop or threading.Event(), poll_s):
-        yield False
+        yield None
         return
-    log.info("this %s holds the %s lock of %s", what, role, store.url.rsplit("@", 1)[-1])
     try:
-        yield True
+        lease = _take_lease(store, role)
+        log.info("this %s holds the %s lock of %s (epoch %d)", what, role, store.url.rsplit("@", 1)[-1], lease.epoch)
+        yield lease
     finally:
         lock.release()
+
+
+def _take_lease(store, role: str) -> Lease:
+    """The next epoch of ``role``; only the lock holder gets here, so the read and the write do not race."""
+    holder = _describe_self()
+    with store.write() as conn:
+        epoch = conn.execute(sa.text("SELECT epoch FROM worker_leases WHERE role = :role"), {"role": role}).scalar()
+        params = {"role": role, "epoch": (epoch or 0) + 1, "holder": holder, "at": time.time()}
+        if epoch is None:
+            conn.execute(sa.text("INSERT INTO worker_leases (role, epoch, holder, acquired_at) "
+                                 "VALUES (:role, :epoch, :holder, :at)"), params)
+        else:
+            conn.execute(sa.text("UPDATE worker_leases SET epoch = :epoch, holder = :holder, acquired_at = :at "
+                                 "WHERE role = :role"), params)
+    return Lease(role, params["epoch"], holder)
+
+
+def check_lease(conn, lease: Lease | None) -> None:
+    """Inside a revision's transaction: refuse it unless ``lease`` is still the role's current one. On PostgreSQL
+    the row stays locked until the transaction ends, so a standby taking over waits for this revision (or this
+    revision sees its epoch); ``None`` (a worker run without a lock, as in tests) checks nothing."""
+    if lease is None:
+        return
+    lock = " FOR UPDATE" if conn.dialect.name == "postgresql" else ""
+    row = conn.execute(sa.text(f"SELECT epoch, holder FROM worker_leases WHERE role = :role{lock}"),
+                       {"role": lease.role}).first()
+    if row is None or row.epoch != lease.epoch:
+        now = "nobody" if row is None else f"epoch {row.epoch} ({row.holder})"
+        raise StaleLeaseError(f"this {ROLES[lease.role]} (epoch {lease.epoch}) lost its lease to {now}: another "
+                              f"worker leads the role now; this one stops writing")
 
 
 def _acquire(lock, role: str, wait: bool, stop: threading.Event, poll_s: float) -> bool:

@@ -24,7 +24,8 @@ from dataclasses import dataclass, field
 from graph_store import scene_inputs as inputs
 from graph_store.scene_inputs import BuilderProgress
 from graph_store.scene_writer import GraphRevisionWriter
-from graph_store.worker_lock import worker_lock
+from graph_store.worker_lock import check_lease, worker_lock
+from urbansg.core.errors import StaleLeaseError
 from scenegraph.builder_state import (BuilderState, keyframe_infos, keyframe_maps, moved, restore,
                                       static_observation, tracks_of)
 from scenegraph.builder_sync import LazyRevision, sync_links, sync_map, sync_roads, sync_tracks, write_fusion_diff
@@ -59,9 +60,10 @@ class _Tally:
 
 
 class SceneGraphBuilder:
-    def __init__(self, store, config: SceneGraphConfig = SceneGraphConfig()):
+    def __init__(self, store, config: SceneGraphConfig = SceneGraphConfig(), lease=None):
         self.store = store
         self.config = config
+        self.lease = lease  # graph_store.worker_lock.Lease while leading the role: fences every commit
         self._state: BuilderState | None = None
 
     @property
@@ -192,7 +194,9 @@ class SceneGraphBuilder:
         return sync_tracks(rev, keys, tracks_of(rows, self.state.applied), self.state)
 
     def _commit(self, conn, revisions: list[LazyRevision], progress: BuilderProgress, tally: _Tally) -> None:
-        """Flush the revisions that were opened, then the progress marker, in the caller's transaction."""
+        """Flush the revisions that were opened, then the progress marker, in the caller's transaction (refused,
+        rolled back, when this builder's lease ended)."""
+        check_lease(conn, self.lease)
         written = [r for r in (rev.flush() for rev in revisions) if r is not None]
         graph_revision = written[-1] if written else self.state.progress.graph_revision
         progress = BuilderProgress(progress.pose_revision, progress.last_obs_id, graph_revision)
@@ -215,16 +219,26 @@ def run_builder_on(store, stop_event: threading.Event, poll_s: float | None = No
                    config: SceneGraphConfig = SceneGraphConfig(), wait: bool = False) -> None:
     """The builder loop on an open Store (``urbansg serve`` hosts it this way on DuckDB), holding the store's
     scene-graph lock (``wait``: for it to be free)."""
-    with worker_lock(store, "scenegraph", wait=wait, stop=stop_event) as held:
-        if held:
-            _loop(store, stop_event, config.builder.poll_s if poll_s is None else poll_s, config)
+    while not stop_event.is_set():
+        with worker_lock(store, "scenegraph", wait=wait, stop=stop_event) as lease:
+            if lease is None:
+                return
+            try:
+                _loop(store, stop_event, config.builder.poll_s if poll_s is None else poll_s, config, lease)
+                return
+            except StaleLeaseError as exc:  # another builder leads now: stand by again (with wait) or stop
+                log.error("scene-graph builder: %s", exc)
+                if not wait:
+                    raise
 
 
-def _loop(store, stop_event: threading.Event, poll: float, config: SceneGraphConfig) -> None:
-    builder = SceneGraphBuilder(store, config)
+def _loop(store, stop_event: threading.Event, poll: float, config: SceneGraphConfig, lease=None) -> None:
+    builder = SceneGraphBuilder(store, config, lease)
     while not stop_event.is_set():
         try:
             report = builder.step()
+        except StaleLeaseError:
+            raise
         except Exception:  # keep running: the next step restores from the store
             log.exception("scene-graph builder step failed")
             stop_event.wait(max(poll, 1.0))

@@ -30,8 +30,8 @@ def register(app: typer.Typer) -> None:
             from graph_store.worker_lock import worker_lock
             from scenegraph.builder import SceneGraphBuilder
 
-            with open_store(url) as store, worker_lock(store, "scenegraph", wait=wait):
-                report = SceneGraphBuilder(store, settings.scenegraph).step()
+            with open_store(url) as store, worker_lock(store, "scenegraph", wait=wait) as lease:
+                report = SceneGraphBuilder(store, settings.scenegraph, lease).step()
             typer.echo(f"revisions {list(report.revisions)}  events {report.events}  "
                        f"placed {report.observations_placed}  keyframes moved {report.keyframes_moved}")
             return

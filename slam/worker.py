@@ -19,6 +19,7 @@ import numpy as np
 from graph_store import slam_tables
 from urbansg.core.records import AgentTransformRecord, KeyframePoseRecord, KeyframeRecord
 from graph_store.worker_lock import worker_lock
+from urbansg.core.errors import StaleLeaseError
 from urbansg.core.slam_config import SlamConfig
 from slam.engine import SlamEngine
 from urbansg.core.records import LoopEdge
@@ -35,6 +36,7 @@ class SlamWorker:
         self.next_edge_id = 0
         self._published = np.zeros((0, 4, 4))
         self.revisions = 0
+        self.lease = None  # set while this worker leads the role (run); its revisions are fenced by it
 
     # -- restart -------------------------------------------------------------------------------
     def restore(self) -> int:
@@ -110,9 +112,11 @@ class SlamWorker:
             "loop_edges": [f"{e.kind}:{e.target_agent}/{e.target_seq}<-{e.source_agent}/{e.source_seq}"
                            for e in edges],
             "maps": self.engine.maps.snapshot(), "batch_ms": round(elapsed * 1e3, 2),
+            "epoch": None if self.lease is None else self.lease.epoch,  # which leadership wrote it
             "timings_ms": {k: round(after[k] - before[k], 2) for k in after},
         }
-        revision = slam_tables.commit_slam_batch(self.store, cause, agents, kf_records, diagnostics, consumed, rows)
+        revision = slam_tables.commit_slam_batch(self.store, cause, agents, kf_records, diagnostics, consumed, rows,
+                                                 self.lease)
         self.next_edge_id += len(rows)
         self.revisions += 1
         log.info("published revision %d: consumed arrival %d (%d loop edges)", revision, batch[-1].arrival, len(rows))
@@ -132,10 +136,22 @@ class SlamWorker:
         return np.flatnonzero(moved)
 
     def run(self, stop_event: threading.Event, wait: bool = False) -> None:
-        """Run until ``stop_event`` is set, holding the store's SLAM lock (``wait``: for it to be free)."""
-        with worker_lock(self.store, "slam", wait=wait, stop=stop_event) as held:
-            if held:
-                self._loop(stop_event)
+        """Run until ``stop_event`` is set, leading the store's SLAM role (``wait``: as a standby until it is
+        free). A leader that lost its lease stops writing; with ``wait`` it goes back to standing by."""
+        while not stop_event.is_set():
+            with worker_lock(self.store, "slam", wait=wait, stop=stop_event) as lease:
+                if lease is None:
+                    return
+                self.lease = lease
+                try:
+                    self._loop(stop_event)
+                    return
+                except StaleLeaseError as exc:
+                    log.error("slam worker: %s", exc)
+                    if not wait:
+                        raise
+                finally:
+                    self.lease = None
 
     def _loop(self, stop_event: threading.Event) -> None:
         replayed = self.restore()
@@ -143,6 +159,8 @@ class SlamWorker:
         while not stop_event.is_set():
             try:
                 n = self.step()
+            except StaleLeaseError:
+                raise
             except Exception:  # keep the last good (published) estimate, rebuild from the store and retry
                 log.exception("slam worker: batch after arrival %d failed; restoring from the store", self.last_arrival)
                 stop_event.wait(1.0)

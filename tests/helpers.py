@@ -37,10 +37,11 @@ TOKENS = {"a1": "tok-a1", "a2": "tok-a2", "a3": "tok-a3"}
 READER_TOKEN = "tok-reader"
 
 
-def make_settings(db_url: str, slam: bool = False, **ingest) -> Settings:
-    """Test servers host the SLAM worker and the scene-graph builder only when ``slam`` is set."""
+def make_settings(db_url: str, slam: bool = False, roles: tuple[str, ...] | None = None, **ingest) -> Settings:
+    """Test servers host the SLAM worker and the scene-graph builder only when ``slam`` is set (``roles``: exactly
+    these)."""
     inline = ",".join(f"{agent}={token}" for agent, token in TOKENS.items()) + f",*analyst={READER_TOKEN}"
-    return Settings(db=db_url, listen="127.0.0.1:0", tokens=inline, serve=ServeSettings(slam=slam, scenegraph=slam),
+    return Settings(db=db_url, listen="127.0.0.1:0", tokens=inline, serve=ServeSettings(roles=roles or (("ingest", "query", "slam", "scenegraph") if slam else ("ingest", "query"))),
                     ingest=IngestSettings(**ingest))
 
 

@@ -18,7 +18,7 @@ REPO = Path(__file__).resolve().parents[1]
 FILE = """
 db = "duckdb:///from-file.duckdb"
 [serve]
-slam = false
+roles = ["ingest", "query", "scenegraph"]
 [slam]
 sc_threshold = 0.3
 batch_keyframes = 8
@@ -42,15 +42,17 @@ def config_file(tmp_path, monkeypatch):
 
 def test_the_file_sets_every_section_and_the_environment_and_options_win(config_file, monkeypatch):
     s = load_settings()
-    assert (s.db, s.serve.slam, s.slam.sc_threshold, s.agent.odometry.num_threads) == \
-        ("duckdb:///from-file.duckdb", False, 0.3, 2)
+    assert (s.db, s.serve.roles, s.slam.sc_threshold, s.agent.odometry.num_threads) == \
+        ("duckdb:///from-file.duckdb", ("ingest", "query", "scenegraph"), 0.3, 2)
     assert s.scenegraph.fusion.min_keyframes == 4 and s.scenegraph.fusion.link_distance("tree") == 1.5
     assert s.scenegraph.fusion.link_distance("pole") == 0.0  # a table given in the file replaces the default one
     monkeypatch.setenv("URBANSG_SLAM__SC_THRESHOLD", "0.25")
     monkeypatch.setenv("URBANSG_SCENEGRAPH__FUSION__MIN_KEYFRAMES", "3")
-    s = load_settings(db="duckdb:///option.duckdb", serve={"slam": True, "scenegraph": None})
-    assert (s.slam.sc_threshold, s.scenegraph.fusion.min_keyframes, s.db, s.serve.slam, s.slam.batch_keyframes) == \
-        (0.25, 3, "duckdb:///option.duckdb", True, 8)
+    monkeypatch.setenv("URBANSG_SERVE__ROLES", "ingest,slam")
+    assert load_settings().serve.roles == ("ingest", "slam")  # the variable, comma-separated, beats the file
+    s = load_settings(db="duckdb:///option.duckdb", serve={"roles": "query"})
+    assert (s.slam.sc_threshold, s.scenegraph.fusion.min_keyframes, s.db, s.serve.roles, s.slam.batch_keyframes) == \
+        (0.25, 3, "duckdb:///option.duckdb", ("query",), 8)
     hash(s.scenegraph)  # still frozen dataclasses: the algorithms hash them
 
 

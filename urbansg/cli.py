@@ -121,10 +121,11 @@ def serve_cmd(
     tokens_file: Optional[str] = typer.Option(None, help="bearer-token file (JSON)"),
     insecure: bool = typer.Option(False, help="development only: no authentication (loopback only)"),
     upgrade: bool = typer.Option(False, help="upgrade the schema to head before serving"),
-    slam: Optional[bool] = typer.Option(None, "--slam/--no-slam",
-                                        help="also run the SLAM worker (default: serve.slam, on)"),
+    roles: Optional[str] = typer.Option(None, help="what this process runs, comma-separated: ingest, query, slam, "
+                                                   "scenegraph (default: serve.roles, all four)"),
+    slam: Optional[bool] = typer.Option(None, "--slam/--no-slam", help="add or remove the slam role"),
     scenegraph: Optional[bool] = typer.Option(None, "--scenegraph/--no-scenegraph",
-                                              help="also run the scene-graph builder (default: serve.scenegraph, on)"),
+                                              help="add or remove the scenegraph role"),
     tls_cert: Optional[str] = typer.Option(None, help="PEM certificate chain (serve TLS)"),
     tls_key: Optional[str] = typer.Option(None, help="PEM private key"),
 ) -> None:
@@ -133,8 +134,14 @@ def serve_cmd(
     from urbansg.core.config import load_settings
 
     settings = load_settings(db=db, listen=listen, tokens_file=tokens_file, insecure=insecure or None,
-                             tls_cert=tls_cert, tls_key=tls_key, serve={"slam": slam, "scenegraph": scenegraph})
-    run_server(settings, upgrade=upgrade)
+                             tls_cert=tls_cert, tls_key=tls_key, serve={"roles": roles})
+    chosen = [r for r in settings.serve.roles if {"slam": slam, "scenegraph": scenegraph}.get(r) is not False]
+    chosen += [r for r, on in (("slam", slam), ("scenegraph", scenegraph)) if on and r not in chosen]
+    if not chosen:
+        from urbansg.core.errors import ConfigError
+        raise ConfigError("no role left to run (--roles and --no-slam/--no-scenegraph removed them all)")
+    run_server(settings.model_copy(update={"serve": settings.serve.model_copy(update={"roles": tuple(chosen)})}),
+               upgrade=upgrade)
 
 
 @app.command("query")

@@ -1,4 +1,5 @@
-"""Assembling and running the gRPC server: ingest + transforms services, health, reflection."""
+"""Assembling and running the gRPC server: the roles it was given (ingest + transforms services, the query
+service, the hosted SLAM worker and scene-graph builder), health, reflection."""
 from __future__ import annotations
 
 import logging
@@ -18,7 +19,7 @@ from ingest.auth import Authenticator, TokenRegistry, is_loopback as _is_loopbac
 from ingest.servicers import IngestCore, IngestServicer, TransformsServicer
 from urbansg.workers import WorkerSupervisor, scene_graph_builder, slam_worker
 from ingest.writer import IngestWriter
-from urbansg.core.config import Settings
+from urbansg.core.config import ROLES, Settings
 from urbansg.core.errors import UrbansgError
 from urbansg.v1 import ingest_pb2, ingest_pb2_grpc, transforms_pb2, transforms_pb2_grpc
 
@@ -53,7 +54,9 @@ class IngestServer:
         # before any untrusted call: DuckDB loses file access and gets its memory cap; user SQL gets its login
         store.confine_for_serving(settings.store.duckdb_memory_limit)
         store.user_sql(settings.query.sql_reader_url)
-        self.writer = IngestWriter(store, limits.write_queue_size, limits.write_batch_max, limits.queue_wait_s)
+        roles = settings.serve
+        self.writer = IngestWriter(store, limits.write_queue_size, limits.write_batch_max, limits.queue_wait_s) \
+            if roles.runs("ingest") else None
         self.health = health.HealthServicer()
         self.server = grpc.server(
             futures.ThreadPoolExecutor(max_workers=thread_pool_size(limits), thread_name_prefix="grpc"),
@@ -63,26 +66,33 @@ class IngestServer:
             options=[("grpc.max_receive_message_length", limits.max_message_bytes),
                      ("grpc.max_send_message_length", limits.max_message_bytes),
                      ("grpc.so_reuseport", 0)])
-        core = IngestCore(self.writer, limits)
-        ingest_pb2_grpc.add_IngestServiceServicer_to_server(
-            IngestServicer(store, core, self.authenticator), self.server)
-        transforms_pb2_grpc.add_TransformsServiceServicer_to_server(
-            TransformsServicer(store, self.authenticator, self.stopping), self.server)
-        # the query service shares this Store: DuckDB allows only one process to open the file for writing
-        from api.servicer import add_to_server as add_query_service
-        self.service_names = (*SERVICE_NAMES, add_query_service(self.server, store, self.authenticator, self.stopping))
+        self.service_names: tuple[str, ...] = ()
+        if roles.runs("ingest"):  # the agents' side: their streams in, their transforms out
+            ingest_pb2_grpc.add_IngestServiceServicer_to_server(
+                IngestServicer(store, IngestCore(self.writer, limits), self.authenticator), self.server)
+            transforms_pb2_grpc.add_TransformsServiceServicer_to_server(
+                TransformsServicer(store, self.authenticator, self.stopping), self.server)
+            self.service_names += SERVICE_NAMES
+        if roles.runs("query"):  # shares this Store: DuckDB allows only one process to open the file for writing
+            from api.servicer import add_to_server as add_query_service
+            self.service_names += (add_query_service(self.server, store, self.authenticator, self.stopping),)
         health_pb2_grpc.add_HealthServicer_to_server(self.health, self.server)
         reflection.enable_server_reflection((*self.service_names, health.SERVICE_NAME, reflection.SERVICE_NAME),
                                             self.server)
         self.port = _bind(self.server, settings)
         self.supervisor: WorkerSupervisor | None = None  # made by start(): it restarts failed workers
-        self.workers = [make(store, self.stopping, settings) for enabled, make in
-                        ((settings.serve.slam, slam_worker), (settings.serve.scenegraph, scene_graph_builder)) if enabled]
+        self.workers = [make(store, self.stopping, settings) for role, make in
+                        (("slam", slam_worker), ("scenegraph", scene_graph_builder)) if roles.runs(role)]
+        if store.dialect == "duckdb" and len(roles.roles) < len(ROLES):
+            log.warning("serving only %s on DuckDB: one process per database file, so the other roles (%s) cannot run "
+                        "anywhere else on it; split roles across processes on PostgreSQL", ", ".join(roles.roles),
+                        ", ".join(r for r in ROLES if r not in roles.roles))
         if self.port == 0:
             raise UrbansgError(f"cannot listen on {settings.listen} (address in use or invalid)")
 
     def start(self) -> "IngestServer":
-        self.writer.start()
+        if self.writer is not None:
+            self.writer.start()
         self.server.start()
         for name in ("", *self.service_names):
             self.health.set(name, health_pb2.HealthCheckResponse.SERVING)
@@ -92,7 +102,7 @@ class IngestServer:
             self.health.set("", status.SERVING if all_alive else status.NOT_SERVING)
 
         self.supervisor = WorkerSupervisor(self.workers, self.stopping, report_workers).start()
-        log.info("urbansg serving on port %d (%s)", self.port, self.store.url)
+        log.info("urbansg serving %s on port %d (%s)", ",".join(self.settings.serve.roles), self.port, self.store.url)
         return self
 
     def stop(self, grace_s: float = 10.0) -> None:
@@ -104,7 +114,8 @@ class IngestServer:
             self.supervisor.stop()
         for worker in self.workers:
             worker.stop()
-        self.writer.stop()
+        if self.writer is not None:
+            self.writer.stop()
         self.store.close()
 
 

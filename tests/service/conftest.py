@@ -13,10 +13,10 @@ def start_server(tmp_path):
     """Factory: start_server(db_url=None, **ingest_limits) -> (server, address)."""
     started = []
 
-    def start(db_url: str | None = None, slam: bool = False, **ingest):
+    def start(db_url: str | None = None, slam: bool = False, roles: tuple[str, ...] | None = None, **ingest):
         url = db_url or f"duckdb:///{tmp_path / f'ingest{len(started)}.duckdb'}"
         upgrade_to_head(url)
-        server = IngestServer(make_settings(url, slam, **ingest), open_store(url)).start()
+        server = IngestServer(make_settings(url, slam, roles, **ingest), open_store(url)).start()
         started.append(server)
         return server, f"127.0.0.1:{server.port}"
 

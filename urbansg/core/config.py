@@ -12,8 +12,10 @@ import json
 import os
 from pathlib import Path
 
-from pydantic import BaseModel, Field
-from pydantic_settings import BaseSettings, SettingsConfigDict, TomlConfigSettingsSource
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, Field, field_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict, TomlConfigSettingsSource
 
 from urbansg.core.agent_config import AgentConfig
 from urbansg.core.errors import ConfigError
@@ -63,11 +65,26 @@ class StoreSettings(BaseModel):
                                                         "default is 80 % of RAM); spills to its temp directory beyond")
 
 
-class ServeSettings(BaseModel):
-    """What `urbansg serve` hosts besides ingest and queries."""
+ROLES = ("ingest", "query", "slam", "scenegraph")
+Role = Literal["ingest", "query", "slam", "scenegraph"]
 
-    slam: bool = Field(True, description="the SLAM worker (a thread on DuckDB, a child process on PostgreSQL)")
-    scenegraph: bool = Field(True, description="the scene-graph builder (a thread on DuckDB, a child process on PostgreSQL)")
+
+class ServeSettings(BaseModel):
+    """What one `urbansg serve` process runs."""
+
+    roles: Annotated[tuple[Role, ...], NoDecode] = Field(
+        ROLES, min_length=1, description="any of ingest (agents' streams and transforms), query, slam (the SLAM "
+                                         "worker), scenegraph (the builder); comma-separated")
+
+    @field_validator("roles", mode="before")
+    @classmethod
+    def _comma_separated(cls, value):
+        if isinstance(value, str):
+            value = [part.strip() for part in value.split(",") if part.strip()]
+        return tuple(dict.fromkeys(value))  # each once, in the order given
+
+    def runs(self, role: str) -> bool:
+        return role in self.roles
 
 
 class Settings(BaseSettings):
@@ -109,7 +126,7 @@ def _given(values: dict) -> dict:
 
 def load_settings(**overrides) -> Settings:
     """The effective settings (defaults < config file < URBANSG_* < ``overrides``, e.g. command-line options;
-    sections as dicts: ``serve={"slam": False}``). A bad value or unreadable file is a ConfigError naming it."""
+    sections as dicts: ``serve={"roles": "ingest,query"}``). A bad value or unreadable file is a ConfigError naming it."""
     import tomllib
 
     from pydantic import ValidationError

@@ -66,6 +66,12 @@ class WorkerLockedError(StoreError):
     """Another worker of the same role (SLAM worker, scene-graph builder) already runs on this store."""
 
 
+class StaleLeaseError(StoreError):
+    """A worker's lease on its role ended (another worker took the role over): its revision is refused."""
+
+    grpc_code = "ABORTED"
+
+
 class SchemaVersionError(StoreError):
     """The database is not at the migration head this code expects."""
 
