@@ -10,7 +10,8 @@ import typer
 def register(app: typer.Typer) -> None:
     @app.command("agent")
     def agent_cmd(
-        server: Optional[str] = typer.Option(None, help="server HOST:PORT (omit with --dry-run)"),
+        server: Optional[str] = typer.Option(None, help="server HOST:PORT, or several ingest replicas HOST:PORT,HOST:PORT "
+                                                        "to fail over between (omit with --dry-run)"),
         agent_id: str = typer.Option(..., help="this vehicle's agent id (must match its token)"),
         dataset: str = typer.Option(..., help="sim:osm:PATH?seed=N, sim:procedural?..., kitti:PATH or robotcar:PATH"),
         agent_index: int = typer.Option(0, help="which agent of a multi-agent simulation this process drives"),

@@ -37,7 +37,7 @@ def stream_agent(address: str, agent_id: str, token: str | None, dataset: str, a
     offset = time_offset_s
     with AgentClient(address, agent_id, token) as client:
         registered = client.register(f"urbansg agent on {dataset} (agent {agent_index})")
-        follower = TransformsFollower(address, agent_id, token).start()
+        follower = TransformsFollower(client.address, agent_id, token).start()  # the server it registered with
         sink = _OffsetOnFirstFrame(client, offset, n * NOMINAL_FRAME_PERIOD_S, config.projection.max_object_points,
                                    registered.limits.max_observations or 1000)
         try:

@@ -14,6 +14,7 @@ import queue
 import threading
 import time
 from collections import OrderedDict, deque
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import grpc
@@ -47,6 +48,7 @@ class ClientStats:
     duplicates: int = 0
     resent: int = 0
     reconnects: int = 0
+    failovers: int = 0  # switches to another server address
     rejected: list[Rejection] = field(default_factory=list)
     ack_latencies_s: list[float] = field(default_factory=list)
 
@@ -107,13 +109,22 @@ class AgentClient:
     send a message the server keeps answering with a retryable code is resent. A message past either bound
     is given up: it appears in ``stats.rejected`` with the last code and a message starting "gave up".
     None lifts a bound. A server that is unreachable costs no attempts (the stream waits for it).
+
+    ``address``: one server, or several ingest replicas of one store ("host:port,host:port" or a sequence). With
+    several, a broken or unreachable stream fails over to the next address and resends what was not acknowledged
+    there (the store's keys make a message acknowledged twice a duplicate, not a second copy); ``stats.failovers``
+    counts the switches, ``address`` is the one in use.
     """
 
-    def __init__(self, address: str, agent_id: str, token: str | None = None, *, send_queue_size: int = 256,
+    def __init__(self, address: str | Sequence[str], agent_id: str, token: str | None = None, *, send_queue_size: int = 256,
                  max_in_flight: int = 128, reconnect_backoff_s: float = 0.2, max_backoff_s: float = 5.0,
                  root_certificates: bytes | None = None, max_attempts: int | None = 20,
                  retry_timeout_s: float | None = 120.0):
-        self.address = address
+        self.addresses = tuple(a.strip() for a in (address.split(",") if isinstance(address, str) else address)
+                               if a.strip())
+        if not self.addresses:
+            raise ValueError("no server address given")
+        self.address = self.addresses[0]
         self.agent_id = agent_id
         self.token = token
         self.stats = ClientStats()
@@ -133,7 +144,9 @@ class AgentClient:
         self._carry: deque = deque()
         self._generation = 0  # of the live stream's request generator
         self._last_break = grpc.StatusCode.UNAVAILABLE  # code of the last broken stream
-        self._channel = channel_for(address, token, root_certificates)
+        self._root_certificates = root_certificates
+        self._channel_lock = threading.Lock()
+        self._channel = channel_for(self.address, token, root_certificates)
         self._stub = ingest_pb2_grpc.IngestServiceStub(self._channel)
         self._thread: threading.Thread | None = None
 
@@ -149,7 +162,8 @@ class AgentClient:
                 if (error.code() is not grpc.StatusCode.UNAVAILABLE or time.monotonic() >= deadline
                         or is_tls_failure(error)):
                     raise
-            time.sleep(min(0.2, max(deadline - time.monotonic(), 0)))
+            if not self._fail_over():  # one server, or every one tried: wait a little before the next round
+                time.sleep(min(0.2, max(deadline - time.monotonic(), 0)))
 
     def send_keyframe(self, seq: int, stamp: float, T_odom_keyframe: np.ndarray, points: np.ndarray,
                       labels: np.ndarray | None = None, timeout: float | None = None) -> int:
@@ -246,12 +260,28 @@ class AgentClient:
         except queue.Empty:
             return None
 
+    def _fail_over(self) -> bool:
+        """Switch to the next address (several given); False when there is one, or the round is complete."""
+        if len(self.addresses) == 1:
+            return False
+        with self._channel_lock:
+            index = (self.addresses.index(self.address) + 1) % len(self.addresses)
+            old, self.address = self._channel, self.addresses[index]
+            self._channel = channel_for(self.address, self.token, self._root_certificates)
+            self._stub = ingest_pb2_grpc.IngestServiceStub(self._channel)
+            self.stats.failovers += 1
+        old.close()
+        log.info("agent %s: failing over to %s", self.agent_id, self.address)
+        return index != 0
+
     def _run(self) -> None:
         backoff = self._backoff[0]
+        # one server: the stream waits for it to come back; several: an unreachable one fails over at once
+        wait_for_ready = len(self.addresses) == 1
         while not self._closing.is_set():
             stream_done = threading.Event()
             try:
-                for ack in self._stub.Stream(self._requests(stream_done), wait_for_ready=True):
+                for ack in self._stub.Stream(self._requests(stream_done), wait_for_ready=wait_for_ready):
                     self._on_ack(ack)
                     backoff = self._backoff[0]
                 stream_done.set()
@@ -261,10 +291,12 @@ class AgentClient:
                 if error.code() in (grpc.StatusCode.UNAUTHENTICATED, grpc.StatusCode.PERMISSION_DENIED):
                     self._fail_all(error)
                     return
-                log.info("agent %s: stream broke (%s); reconnecting in %.1f s", self.agent_id, error.code(), backoff)
+                log.info("agent %s: stream to %s broke (%s)", self.agent_id, self.address, error.code())
             if self._closing.is_set():
                 break
             self.stats.reconnects += 1
+            if self._fail_over():  # another replica may be up: no pause before trying it
+                continue
             self._closing.wait(backoff)
             backoff = min(backoff * 2, self._backoff[1])
 
