@@ -13,6 +13,7 @@ import numpy as np
 import sqlalchemy as sa
 
 from graph_store.bulk import bulk_insert
+from graph_store.notify import notify
 from graph_store.store import insert_pose_revision
 from graph_store.worker_lock import check_lease
 from graph_store.columns import POSE_FIELDS, pose_columns, pose_from_row
@@ -35,6 +36,7 @@ def commit_slam_batch(store, cause: str, agents: Sequence[AgentTransformRecord],
     when ``lease`` (graph_store.worker_lock.Lease) is no longer the SLAM role's current one."""
     with store.write() as conn:
         check_lease(conn, lease)
+        notify(conn, "pose_revisions")
         revision = insert_pose_revision(conn, cause, agents, keyframes, diagnostics)
         bulk_insert(conn, "slam_keyframes", {
             "arrival": [r.arrival for r in consumed], "node_key": [r.node_key for r in consumed],

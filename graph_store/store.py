@@ -23,6 +23,7 @@ from graph_store.bulk import bulk_insert
 from graph_store.columns import POSE_FIELDS, box_columns, pose_columns, pose_from_row
 from graph_store.engine import create_store_engine, dialect_of, duckdb_path, normalise_url
 from graph_store.migrate import require_head
+from graph_store.notify import notify
 from urbansg.core.records import (
     AgentRecord, AgentTransformRecord, KeyframePoseRecord, KeyframeRecord, ObservationBatchRecord,
     PoseRevisionRecord, WriteOutcome, WriteStatus,
@@ -193,7 +194,10 @@ class Store:
         commit together, or none do if the transaction fails (the caller may then retry singly).
         """
         with self.write() as conn:
-            return _IngestPlan(conn, items).execute()
+            outcomes = _IngestPlan(conn, items).execute()
+            if any(o.status is WriteStatus.STORED for o in outcomes):
+                notify(conn, "ingest")  # delivered at commit: the workers wake for it
+            return outcomes
 
     def keyframe_counts(self) -> dict[str, int]:
         with self.read() as conn:

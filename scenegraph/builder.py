@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 from graph_store import scene_inputs as inputs
 from graph_store.scene_inputs import BuilderProgress
 from graph_store.scene_writer import GraphRevisionWriter
+from graph_store.notify import Waiter, notify
 from graph_store.worker_lock import check_lease, worker_lock
 from urbansg.core.errors import StaleLeaseError
 from scenegraph.builder_state import (BuilderState, keyframe_infos, keyframe_maps, moved, restore,
@@ -198,6 +199,8 @@ class SceneGraphBuilder:
         rolled back, when this builder's lease ended)."""
         check_lease(conn, self.lease)
         written = [r for r in (rev.flush() for rev in revisions) if r is not None]
+        if written:
+            notify(conn, "graph_revisions")
         graph_revision = written[-1] if written else self.state.progress.graph_revision
         progress = BuilderProgress(progress.pose_revision, progress.last_obs_id, graph_revision)
         inputs.write_progress(conn, progress)
@@ -233,7 +236,15 @@ def run_builder_on(store, stop_event: threading.Event, poll_s: float | None = No
 
 
 def _loop(store, stop_event: threading.Event, poll: float, config: SceneGraphConfig, lease=None) -> None:
-    builder = SceneGraphBuilder(store, config, lease)
+    waiter = Waiter(store, "ingest", "pose_revisions")
+    try:
+        _steps(SceneGraphBuilder(store, config, lease), stop_event, poll, config.builder.wake_fallback_s, waiter)
+    finally:
+        waiter.close()
+
+
+def _steps(builder: SceneGraphBuilder, stop_event: threading.Event, poll: float, fallback_s: float,
+           waiter: Waiter) -> None:
     while not stop_event.is_set():
         try:
             report = builder.step()
@@ -241,10 +252,10 @@ def _loop(store, stop_event: threading.Event, poll: float, config: SceneGraphCon
             raise
         except Exception:  # keep running: the next step restores from the store
             log.exception("scene-graph builder step failed")
-            stop_event.wait(max(poll, 1.0))
+            stop_event.wait(1.0)
             continue
         if report.changed:
             log.info("scene graph: revisions %s, events %s, %d observations placed, %d keyframes moved",
                      list(report.revisions), report.events, report.observations_placed, report.keyframes_moved)
         else:
-            stop_event.wait(poll)
+            waiter.wait(poll, fallback_s, stop_event)

@@ -17,6 +17,7 @@ from dataclasses import replace
 import numpy as np
 
 from graph_store import slam_tables
+from graph_store.notify import Waiter
 from urbansg.core.records import AgentTransformRecord, KeyframePoseRecord, KeyframeRecord
 from graph_store.worker_lock import worker_lock
 from urbansg.core.errors import StaleLeaseError
@@ -156,6 +157,13 @@ class SlamWorker:
     def _loop(self, stop_event: threading.Event) -> None:
         replayed = self.restore()
         log.info("slam worker: replayed %d keyframes, continuing after arrival %d", replayed, self.last_arrival)
+        waiter = Waiter(self.store, "ingest")
+        try:
+            self._steps(stop_event, waiter)
+        finally:
+            waiter.close()
+
+    def _steps(self, stop_event: threading.Event, waiter: Waiter) -> None:
         while not stop_event.is_set():
             try:
                 n = self.step()
@@ -167,7 +175,7 @@ class SlamWorker:
                 self.restore()
                 continue
             if n == 0:
-                stop_event.wait(self.config.poll_interval_s)
+                waiter.wait(self.config.poll_interval_s, self.config.wake_fallback_s, stop_event)
 
 
 def _labels(k: KeyframeRecord) -> np.ndarray | None:

@@ -107,6 +107,7 @@ class BuilderParams:
     observation_batch: int = 50_000  # observations read per graph revision
     default_box_m: float = 0.5  # side of the box given to a static observation that carries none
     poll_s: float = 1.0  # idle wait of the builder process
+    wake_fallback_s: float = 5.0  # on PostgreSQL it wakes on notifications; without one it looks after this long
 
 
 @dataclass(frozen=True)

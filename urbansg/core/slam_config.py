@@ -67,5 +67,6 @@ class SlamConfig(BaseModel):
     # -- worker loop ------------------------------------------------------------------------
     batch_keyframes: int = Field(50, description="keyframes read per store poll (one revision per batch)")
     poll_interval_s: float = Field(0.2, description="sleep when no new keyframes arrived")
+    wake_fallback_s: float = Field(5.0, description="on PostgreSQL the worker wakes on a notification of new keyframes; without one it looks after this long (s)")
     publish_min_t: float = Field(0.005, description="a keyframe pose moving less than this (m) is not re-published")
     publish_min_r: float = Field(0.0005, description="... and rotating less than this (rad)")

@@ -1,0 +1,75 @@
+"""Wake-ups instead of polling, on PostgreSQL: a write that gives a worker something to do sends a notification
+(``pg_notify``, delivered when its transaction commits) and the worker waits on ``LISTEN`` for it.
+
+Channels: ``ingest`` (keyframes and observation batches stored: the SLAM worker and the builder), ``pose_revisions``
+(the builder, the transforms streams), ``graph_revisions`` (the event streams). A waiter still wakes after its
+poll interval without a notification (a missed one costs one interval, never a stall); on DuckDB, where readers
+and writers share one process, waiting is that poll interval alone.
+"""
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+import sqlalchemy as sa
+
+log = logging.getLogger(__name__)
+
+CHANNELS = {"ingest": "urbansg_ingest", "pose_revisions": "urbansg_pose_revisions",
+            "graph_revisions": "urbansg_graph_revisions"}
+
+
+def notify(conn: sa.Connection, channel: str) -> None:
+    """Inside a write transaction: wake the listeners of ``channel`` when it commits (PostgreSQL; no-op on DuckDB)."""
+    if conn.dialect.name == "postgresql":
+        conn.execute(sa.text("SELECT pg_notify(:channel, '')"), {"channel": CHANNELS[channel]})
+
+
+class Waiter:
+    """Waits for a notification on any of ``channels``, for at most a fallback interval, then the caller looks
+    anyway. Holds one dedicated PostgreSQL connection (``close()`` it); without one (DuckDB, or the connection
+    was lost) ``listening`` is False and the caller waits its poll interval instead. Notifications that arrived
+    while nobody waited are taken by the next wait, so work committed between two waits is never slept through."""
+
+    def __init__(self, store, *channels: str):
+        self._conn = None
+        if store.dialect == "postgresql":
+            raw = store.engine.raw_connection()
+            self._conn = raw.driver_connection
+            raw.detach()  # its own session for as long as it listens, never back into the pool
+            self._conn.autocommit = True
+            for channel in channels:
+                self._conn.execute(f"LISTEN {CHANNELS[channel]}")
+
+    @property
+    def listening(self) -> bool:
+        return self._conn is not None
+
+    def wait(self, poll_s: float, fallback_s: float, stop: threading.Event) -> bool:
+        """An idle worker's wait: ``poll_s`` at least (a worker woken by every commit would split its work into
+        many small revisions), then until a notification (True), ``fallback_s`` in all, or ``stop`` (seen within
+        half a second). Without a listening connection: ``poll_s``, as polling does."""
+        if stop.wait(poll_s) or self._conn is None:
+            return False
+        deadline = time.monotonic() + fallback_s - poll_s
+        while not stop.is_set() and (remaining := deadline - time.monotonic()) > 0:
+            if self._conn is None:
+                stop.wait(remaining)
+                return False
+            try:
+                if any(True for _ in self._conn.notifies(timeout=min(remaining, 0.5), stop_after=1)):
+                    for _ in self._conn.notifies(timeout=0):  # the others queued meanwhile: one step serves all
+                        pass
+                    return True
+            except Exception as exc:  # noqa: BLE001 - a lost listening connection falls back to polling
+                log.warning("lost the notification connection (%s); polling from now on", exc)
+                self.close()
+        return False
+
+    def close(self) -> None:
+        if self._conn is not None:
+            try:
+                self._conn.close()
+            finally:
+                self._conn = None
