@@ -23,13 +23,16 @@ def _abort(context: grpc.ServicerContext, code: grpc.StatusCode, message: str, f
 
 
 class QueryServicer(query_pb2_grpc.QueryServiceServicer):
-    """Shares the server's Store (DuckDB allows one process); SubscribeEvents polls the event log."""
+    """Shares the server's Store (DuckDB allows one process); SubscribeEvents is woken by the builder's revisions
+    on PostgreSQL (Store.changes) and polls the event log on DuckDB."""
 
-    def __init__(self, store, authenticator: Authenticator, stopping: threading.Event, poll_s: float = 0.1):
+    poll_s = 0.1
+    fallback_s = 5.0
+
+    def __init__(self, store, authenticator: Authenticator, stopping: threading.Event):
         self.store = store
         self.auth = authenticator
         self.stopping = stopping
-        self.poll_s = poll_s
 
     def _authorise(self, context) -> None:
         if READ_SCOPE not in self.auth.of_context(context).scopes:
@@ -63,14 +66,16 @@ class QueryServicer(query_pb2_grpc.QueryServiceServicer):
     def SubscribeEvents(self, request, context):
         self._authorise(context)
         last = request.since_revision
+        changes = self.store.changes("graph_revisions")
         while context.is_active() and not self.stopping.is_set():
+            seen = changes.generation
             # a revision's events commit together: once one is visible, all of it is
             events = self._call(context, queries.events_between, self.store, last, None)
             for event in events:
                 yield wire.event_message(event)
                 last = max(last, event.revision)
             if not events:
-                self.stopping.wait(self.poll_s)
+                changes.wait(seen, self.poll_s, self.fallback_s, self.stopping)
 
     def Sql(self, request, context):
         self._authorise(context)

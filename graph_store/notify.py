@@ -73,3 +73,68 @@ class Waiter:
                 self._conn.close()
             finally:
                 self._conn = None
+
+
+class Broadcast:
+    """One listening connection per Store and channel, shared by any number of waiters (a server's transforms and
+    event streams: one connection for all their subscribers, not one each). ``generation`` counts the
+    notifications seen; a waiter reads it before it reads the store and waits for it to change, so a notification
+    that lands between its read and its wait is not slept through. Without a listening connection (DuckDB, or it
+    was lost) a wait is the caller's poll interval."""
+
+    def __init__(self, store, channel: str):
+        self.generation = 0
+        self._changed = threading.Condition()
+        self._closed = threading.Event()
+        self._conn = None
+        self._thread = None
+        if store.dialect == "postgresql":
+            raw = store.engine.raw_connection()
+            self._conn = raw.driver_connection
+            raw.detach()
+            self._conn.autocommit = True
+            self._conn.execute(f"LISTEN {CHANNELS[channel]}")
+            self._thread = threading.Thread(target=self._pump, name=f"listen-{channel}", daemon=True)
+            self._thread.start()
+
+    @property
+    def listening(self) -> bool:
+        return self._conn is not None
+
+    def _pump(self) -> None:
+        while not self._closed.is_set():
+            try:
+                woken = any(True for _ in self._conn.notifies(timeout=0.5, stop_after=1))
+                if woken:
+                    for _ in self._conn.notifies(timeout=0):
+                        pass
+            except Exception as exc:  # noqa: BLE001 - waiters fall back to polling
+                if not self._closed.is_set():
+                    log.warning("lost the notification connection (%s); streams poll from now on", exc)
+                self._conn = None
+                woken = True  # wake everyone so they see the fallback
+            if woken:
+                with self._changed:
+                    self.generation += 1
+                    self._changed.notify_all()
+            if self._conn is None:
+                return
+
+    def wait(self, seen: int, poll_s: float, fallback_s: float, stop: threading.Event) -> None:
+        """Until ``generation`` differs from ``seen`` (at most ``fallback_s``), or ``stop``; ``poll_s`` when not
+        listening."""
+        if self._conn is None:
+            stop.wait(poll_s)
+            return
+        deadline = time.monotonic() + fallback_s
+        with self._changed:
+            while self.generation == seen and not stop.is_set() and (left := deadline - time.monotonic()) > 0:
+                self._changed.wait(min(left, 0.5))
+
+    def close(self) -> None:
+        self._closed.set()
+        if self._thread is not None:
+            self._thread.join(5.0)
+        if self._conn is not None:
+            self._conn.close()
+            self._conn = None

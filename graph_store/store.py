@@ -23,7 +23,7 @@ from graph_store.bulk import bulk_insert
 from graph_store.columns import POSE_FIELDS, box_columns, pose_columns, pose_from_row
 from graph_store.engine import create_store_engine, dialect_of, duckdb_path, normalise_url
 from graph_store.migrate import require_head
-from graph_store.notify import notify
+from graph_store.notify import Broadcast, notify
 from urbansg.core.records import (
     AgentRecord, AgentTransformRecord, KeyframePoseRecord, KeyframeRecord, ObservationBatchRecord,
     PoseRevisionRecord, WriteOutcome, WriteStatus,
@@ -48,12 +48,23 @@ class Store:
         self.engine = engine
         self._write_lock = threading.Lock()
         self._user_sql = None
+        self._broadcasts: dict[str, Broadcast] = {}
+        self._broadcasts_lock = threading.Lock()
 
     # -- lifecycle ---------------------------------------------------------------------------
     def close(self) -> None:
+        for broadcast in self._broadcasts.values():
+            broadcast.close()
         if self._user_sql is not None:
             self._user_sql.close()
         self.engine.dispose()
+
+    def changes(self, channel: str) -> Broadcast:
+        """The shared wake-up of ``channel`` ('pose_revisions', 'graph_revisions', 'ingest'; graph_store.notify)."""
+        with self._broadcasts_lock:
+            if channel not in self._broadcasts:
+                self._broadcasts[channel] = Broadcast(self, channel)
+            return self._broadcasts[channel]
 
     def confine_for_serving(self, duckdb_memory_limit: str) -> None:
         """Before serving untrusted callers: DuckDB loses file access and settings changes, and gets a memory cap.

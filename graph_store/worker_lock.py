@@ -152,6 +152,17 @@ def _take_lease(store, role: str) -> Lease:
     return Lease(role, params["epoch"], holder)
 
 
+def lease_holder(store, role: str) -> str | None:
+    """Who took ``role``'s newest lease ('pid N on HOST, thread T'); it may have ended since (see the lock)."""
+    with store.read() as conn:
+        return conn.execute(sa.text("SELECT holder FROM worker_leases WHERE role = :role"), {"role": role}).scalar()
+
+
+def holder_is(holder: str | None, pid: int) -> bool:
+    """Whether a lease holder string names process ``pid`` on this host."""
+    return holder is not None and holder.startswith(f"pid {pid} on {socket.gethostname()},")
+
+
 def check_lease(conn, lease: Lease | None) -> None:
     """Inside a revision's transaction: refuse it unless ``lease`` is still the role's current one. On PostgreSQL
     the row stays locked until the transaction ends, so a standby taking over waits for this revision (or this

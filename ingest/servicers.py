@@ -175,13 +175,16 @@ def _abort(context: grpc.ServicerContext, answer: Answer):
 
 
 class TransformsServicer(transforms_pb2_grpc.TransformsServiceServicer):
-    """Streams stored pose-graph revisions; polls the store, since the SLAM worker is another process."""
+    """Streams stored pose-graph revisions. The SLAM worker is another thread or process: on PostgreSQL its
+    revisions wake the streams (Store.changes), on DuckDB they poll the store every ``poll_s``."""
 
-    def __init__(self, store: Store, authenticator: Authenticator, stopping: threading.Event, poll_s: float = 0.2):
+    poll_s = 0.2
+    fallback_s = 5.0  # woken by notifications, a stream still looks this often
+
+    def __init__(self, store: Store, authenticator: Authenticator, stopping: threading.Event):
         self.store = store
         self.auth = authenticator
         self.stopping = stopping
-        self.poll_s = poll_s
 
     def _authorise(self, context) -> None:
         if "transforms" not in self.auth.of_context(context).scopes:
@@ -199,13 +202,15 @@ class TransformsServicer(transforms_pb2_grpc.TransformsServiceServicer):
         self._authorise(context)
         last = request.after_revision
         agents = list(request.agent_ids) or None
+        changes = self.store.changes("pose_revisions")
         while context.is_active() and not self.stopping.is_set():
+            seen = changes.generation
             revisions = self._read(context, lambda: self.store.pose_revisions_after(last, agents, limit=50))
             for revision in revisions:
                 yield pose_revision_message(revision)
                 last = revision.revision
             if not revisions:
-                self.stopping.wait(self.poll_s)
+                changes.wait(seen, self.poll_s, self.fallback_s, self.stopping)
 
     def GetLatest(self, request, context):
         self._authorise(context)

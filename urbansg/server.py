@@ -101,7 +101,14 @@ class IngestServer:
             status = health_pb2.HealthCheckResponse
             self.health.set("", status.SERVING if all_alive else status.NOT_SERVING)
 
-        self.supervisor = WorkerSupervisor(self.workers, self.stopping, report_workers).start()
+        def report_roles(workers) -> None:  # per role: running (leading or standing by), and leading
+            status = health_pb2.HealthCheckResponse
+            for worker in workers:
+                self.health.set(f"urbansg.worker.{worker.name}", status.SERVING if worker.alive else status.NOT_SERVING)
+                self.health.set(f"urbansg.worker.{worker.name}.leader",
+                                status.SERVING if worker.leads else status.NOT_SERVING)
+
+        self.supervisor = WorkerSupervisor(self.workers, self.stopping, report_workers, on_check=report_roles).start()
         log.info("urbansg serving %s on port %d (%s)", ",".join(self.settings.serve.roles), self.port, self.store.url)
         return self
 

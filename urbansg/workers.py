@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 from graph_store.store import Store
 from urbansg.core.config import Settings
+from graph_store.worker_lock import holder_is, lease_holder
 from urbansg.core.errors import UrbansgError
 from urbansg.lifeline import child_env
 
@@ -43,8 +44,9 @@ class HostedWorker:
             self._thread.start()
         else:
             # no preexec_fn: the child asks for the parent-death signal itself (see urbansg/lifeline.py)
+            # --wait: where another server's worker leads the role, this one stands by to take over
             self._process = subprocess.Popen([sys.executable, "-m", "urbansg.cli", *self.cli_args,
-                                              "--db", self.store.url], env=child_env())
+                                              "--db", self.store.url, "--wait"], env=child_env())
         log.info("%s worker started (%s)", self.name, "thread" if self._thread else f"pid {self._process.pid}")
         return self
 
@@ -64,6 +66,15 @@ class HostedWorker:
         if self._thread is not None:
             return self._thread.is_alive()
         return self._process is not None and self._process.poll() is None
+
+    @property
+    def leads(self) -> bool:
+        """Whether it runs and holds its role's lease (a hosted process with --wait may be standing by)."""
+        if not self.alive:
+            return False
+        if self._thread is not None:  # DuckDB: the role's lock is this process's, and this thread took it
+            return True
+        return holder_is(lease_holder(self.store, self.name), self._process.pid)
 
     @property
     def pid(self) -> int | None:
@@ -110,10 +121,12 @@ class WorkerSupervisor:
     """
 
     def __init__(self, workers: list[HostedWorker], stopping: threading.Event, on_change, *, check_s: float = 0.5,
-                 max_restarts: int = 5, backoff_s: float = 1.0, max_backoff_s: float = 30.0, stable_s: float = 60.0):
+                 max_restarts: int = 5, backoff_s: float = 1.0, max_backoff_s: float = 30.0, stable_s: float = 60.0,
+                 on_check=None):
         self.watched = [_Watched(worker) for worker in workers]
         self.stopping = stopping
         self.on_change = on_change
+        self.on_check = on_check  # called with the workers after every check (per-role health)
         self.check_s, self.max_restarts, self.stable_s = check_s, max_restarts, stable_s
         self.backoff_s, self.max_backoff_s = backoff_s, max_backoff_s
         self.all_alive = True  # as the server reports when it starts
@@ -165,6 +178,11 @@ class WorkerSupervisor:
         if all_alive != self.all_alive:
             self.all_alive = all_alive
             self.on_change(all_alive)
+        if self.on_check is not None:
+            try:
+                self.on_check([watched.worker for watched in self.watched])
+            except Exception as exc:  # noqa: BLE001 - e.g. the database is briefly unreachable: next check
+                log.warning("worker health check failed: %s", exc)
 
     def _failed(self, watched: _Watched, now: float) -> None:
         name, reason = watched.worker.name, watched.worker.failure

@@ -184,3 +184,28 @@ def test_a_standby_builder_takes_over_within_seconds_of_a_sigkilled_leader(pg_ur
         took_over_s = time.monotonic() - killed
     print(f"standby builder's first revision {took_over_s:.2f} s after the leader's SIGKILL")
     assert took_over_s < 10.0
+
+
+@pytest.mark.postgres
+@pytest.mark.timeout(180)
+def test_a_second_server_hosts_a_standby_that_health_shows_and_that_takes_over(start_server, pg_url):
+    """Two `serve --roles slam` on one PostgreSQL database: the second's hosted worker stands by (health
+    `urbansg.worker.slam` SERVING, `urbansg.worker.slam.leader` NOT_SERVING) and leads once the first's worker is
+    SIGKILLed; the first server restarts its worker, which now stands by."""
+    import os
+
+    from test_roles import _health
+
+    first, first_address = start_server(pg_url, roles=("slam",))
+    wait_until(lambda: _health(first_address, "urbansg.worker.slam.leader") == "SERVING", 60, "the first to lead")
+    second, second_address = start_server(pg_url, roles=("slam",))
+    wait_until(lambda: _health(second_address, "urbansg.worker.slam") == "SERVING", 60, "the standby to run")
+    time.sleep(1.0)  # a few health checks
+    assert _health(second_address, "urbansg.worker.slam.leader") == "NOT_SERVING"
+    os.kill(first.workers[0].pid, signal.SIGKILL)
+    killed = time.monotonic()
+    wait_until(lambda: _health(second_address, "urbansg.worker.slam.leader") == "SERVING", 10, "the standby to lead")
+    print(f"the second server's worker leads {time.monotonic() - killed:.2f} s after the first's was SIGKILLed")
+    wait_until(lambda: _health(first_address, "urbansg.worker.slam") == "SERVING", 30, "the first to restart its worker")
+    time.sleep(1.0)
+    assert _health(first_address, "urbansg.worker.slam.leader") == "NOT_SERVING"

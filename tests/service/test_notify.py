@@ -98,3 +98,45 @@ def test_a_pose_revision_wakes_the_builder(pg_url):
             stop.set()
             running.join(30)
     assert not raised
+
+
+@pytest.mark.postgres
+def test_a_broadcast_wakes_its_waiters_once_per_notification(pg_url):
+    from graph_store.migrate import upgrade_to_head
+
+    upgrade_to_head(pg_url)
+    with open_store(pg_url) as store:
+        changes = store.changes("pose_revisions")
+        assert changes.listening and store.changes("pose_revisions") is changes  # one per store and channel
+        seen = changes.generation
+        with store.write() as conn:
+            notify(conn, "pose_revisions")
+        started = time.monotonic()
+        changes.wait(seen, 0.05, FALLBACK_S, threading.Event())
+        assert changes.generation == seen + 1 and time.monotonic() - started < 5.0
+
+
+@pytest.mark.postgres
+@pytest.mark.timeout(120)
+def test_a_transforms_stream_is_woken_by_the_slam_revision(start_server, pg_url, monkeypatch):
+    """With the streams' fallback at two minutes, a subscriber gets a new revision within seconds only through the
+    notification its commit sends."""
+    from helpers import READER_TOKEN
+    from ingest.client import channel_for
+    from ingest.servicers import TransformsServicer
+    from urbansg.v1 import transforms_pb2, transforms_pb2_grpc
+
+    monkeypatch.setattr(TransformsServicer, "fallback_s", FALLBACK_S)
+    srv, address = start_server(pg_url, roles=("ingest",))
+    stub = transforms_pb2_grpc.TransformsServiceStub(channel_for(address, READER_TOKEN))
+    stream = stub.Subscribe(transforms_pb2.SubscribeTransformsRequest(), timeout=60)
+    time.sleep(1.5)  # the stream has read nothing and waits
+    with open_store(pg_url) as store:
+        _keyframes(store, range(3))
+        SlamWorker(store, SlamConfig()).step()
+        committed = time.monotonic()
+    first = next(iter(stream))
+    latency = time.monotonic() - committed
+    stream.cancel()
+    print(f"transforms stream woken {latency:.2f} s after the revision's commit")
+    assert first.revision >= 1 and latency < 5.0

@@ -22,6 +22,27 @@ INGEST_SERVICE = SERVICE_NAMES[0]
 QUERY_SERVICE = "urbansg.v1.QueryService"
 
 
+def stream_and_wait_placed(address: str, pg_url: str, n: int, timeout_s: float = 120.0):
+    """Stream ``n`` keyframes of agent a1 to ``address`` (one or several replicas), all acknowledged; return the
+    pose revision that placed the last of them."""
+    rng = np.random.default_rng(0)
+    with AgentClient(address, "a1", TOKENS["a1"]) as client:
+        client.register()
+        for seq in range(n):
+            T = np.eye(4)
+            T[0, 3] = 2.0 * seq
+            client.send_keyframe(seq, time.time(), T, synthetic_keyframe(rng, 4000))
+        assert client.flush(60)
+    deadline = time.monotonic() + timeout_s
+    with open_store(pg_url) as store:
+        while time.monotonic() < deadline:
+            latest = store.latest_pose_revision(["a1"])
+            if latest is not None and latest.diagnostics.get("consumed_arrival", 0) >= n:
+                return latest
+            time.sleep(0.5)
+    raise AssertionError(f"no revision placed the {n} keyframes within {timeout_s:g} s")
+
+
 def _health(address: str, service: str):
     stub = health_pb2_grpc.HealthStub(grpc.insecure_channel(address))
     try:
@@ -69,23 +90,8 @@ def test_ingest_and_the_workers_run_in_separate_servers_on_one_postgresql(start_
     try:
         wait_healthy(f"127.0.0.1:{port}", workers, 60)
         assert _health(f"127.0.0.1:{port}", INGEST_SERVICE) == "NOT_FOUND"
-        rng = np.random.default_rng(0)
-        with AgentClient(address, "a1", TOKENS["a1"]) as client:
-            client.register()
-            for seq in range(3):
-                T = np.eye(4)
-                T[0, 3] = 2.0 * seq
-                client.send_keyframe(seq, time.time(), T, synthetic_keyframe(rng, 4000))
-            assert client.flush(60)
-        deadline = time.monotonic() + 120
-        with open_store(pg_url) as store:
-            while time.monotonic() < deadline:
-                latest = store.latest_pose_revision(["a1"])
-                if latest is not None and latest.diagnostics.get("consumed_arrival", 0) >= 3:
-                    break
-                time.sleep(0.5)
-            assert latest is not None and latest.diagnostics["consumed_arrival"] >= 3
-            assert latest.diagnostics["epoch"] is not None  # written by the elected worker of the second server
+        latest = stream_and_wait_placed(address, pg_url, 3)
+        assert latest.diagnostics["epoch"] is not None  # written by the elected worker of the second server
     finally:
         workers.terminate()
         workers.wait(30)
