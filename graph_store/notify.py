@@ -26,6 +26,19 @@ def notify(conn: sa.Connection, channel: str) -> None:
         conn.execute(sa.text("SELECT pg_notify(:channel, '')"), {"channel": CHANNELS[channel]})
 
 
+def _listening(store, channels):
+    """A psycopg connection of its own, listening on ``channels`` (PostgreSQL); None on DuckDB."""
+    if store.dialect != "postgresql":
+        return None
+    raw = store.engine.raw_connection()
+    conn = raw.driver_connection
+    raw.detach()  # its own session for as long as it listens, never back into the pool
+    conn.autocommit = True
+    for channel in channels:
+        conn.execute(f"LISTEN {CHANNELS[channel]}")
+    return conn
+
+
 class Waiter:
     """Waits for a notification on any of ``channels``, for at most a fallback interval, then the caller looks
     anyway. Holds one dedicated PostgreSQL connection (``close()`` it); without one (DuckDB, or the connection
@@ -33,14 +46,7 @@ class Waiter:
     while nobody waited are taken by the next wait, so work committed between two waits is never slept through."""
 
     def __init__(self, store, *channels: str):
-        self._conn = None
-        if store.dialect == "postgresql":
-            raw = store.engine.raw_connection()
-            self._conn = raw.driver_connection
-            raw.detach()  # its own session for as long as it listens, never back into the pool
-            self._conn.autocommit = True
-            for channel in channels:
-                self._conn.execute(f"LISTEN {CHANNELS[channel]}")
+        self._conn = _listening(store, channels)
 
     @property
     def listening(self) -> bool:
@@ -86,14 +92,9 @@ class Broadcast:
         self.generation = 0
         self._changed = threading.Condition()
         self._closed = threading.Event()
-        self._conn = None
         self._thread = None
-        if store.dialect == "postgresql":
-            raw = store.engine.raw_connection()
-            self._conn = raw.driver_connection
-            raw.detach()
-            self._conn.autocommit = True
-            self._conn.execute(f"LISTEN {CHANNELS[channel]}")
+        self._conn = _listening(store, (channel,))
+        if self._conn is not None:
             self._thread = threading.Thread(target=self._pump, name=f"listen-{channel}", daemon=True)
             self._thread.start()
 

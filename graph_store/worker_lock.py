@@ -137,6 +137,24 @@ def worker_lock(store, role: str, *, wait: bool = False, stop: threading.Event |
         lock.release()
 
 
+def lead(store, role: str, body, *, wait: bool, stop: threading.Event) -> None:
+    """Run ``body(lease)`` while leading ``role`` until ``stop``. A leader that loses its lease (StaleLeaseError
+    from a fenced revision) stops writing: with ``wait`` it stands by for the role again, without it the error
+    goes to the caller."""
+    what = ROLES[role]
+    while not stop.is_set():
+        with worker_lock(store, role, wait=wait, stop=stop) as lease:
+            if lease is None:
+                return
+            try:
+                body(lease)
+                return
+            except StaleLeaseError as exc:
+                log.error("%s: %s", what, exc)
+                if not wait:
+                    raise
+
+
 def _take_lease(store, role: str) -> Lease:
     """The next epoch of ``role``; only the lock holder gets here, so the read and the write do not race."""
     holder = _describe_self()

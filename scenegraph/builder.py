@@ -25,7 +25,7 @@ from graph_store import scene_inputs as inputs
 from graph_store.scene_inputs import BuilderProgress
 from graph_store.scene_writer import GraphRevisionWriter
 from graph_store.notify import Waiter, notify
-from graph_store.worker_lock import check_lease, worker_lock
+from graph_store.worker_lock import check_lease, lead
 from urbansg.core.errors import StaleLeaseError
 from scenegraph.builder_state import (BuilderState, keyframe_infos, keyframe_maps, moved, restore,
                                       static_observation, tracks_of)
@@ -222,17 +222,8 @@ def run_builder_on(store, stop_event: threading.Event, poll_s: float | None = No
                    config: SceneGraphConfig = SceneGraphConfig(), wait: bool = False) -> None:
     """The builder loop on an open Store (``urbansg serve`` hosts it this way on DuckDB), holding the store's
     scene-graph lock (``wait``: for it to be free)."""
-    while not stop_event.is_set():
-        with worker_lock(store, "scenegraph", wait=wait, stop=stop_event) as lease:
-            if lease is None:
-                return
-            try:
-                _loop(store, stop_event, config.builder.poll_s if poll_s is None else poll_s, config, lease)
-                return
-            except StaleLeaseError as exc:  # another builder leads now: stand by again (with wait) or stop
-                log.error("scene-graph builder: %s", exc)
-                if not wait:
-                    raise
+    poll = config.builder.poll_s if poll_s is None else poll_s
+    lead(store, "scenegraph", lambda lease: _loop(store, stop_event, poll, config, lease), wait=wait, stop=stop_event)
 
 
 def _loop(store, stop_event: threading.Event, poll: float, config: SceneGraphConfig, lease=None) -> None:

@@ -304,16 +304,17 @@ class SlamEngine:
         cfg = self._join_config
         for pending in list(self._pending_joins):
             target_agent, source_agent = self.nodes[pending.target][0], self.nodes[pending.source][0]
-            ahead = {a: self.travel[key] - self.travel[k] for a, k in
-                     ((target_agent, pending.target), (source_agent, pending.source)) if a == agent_id}
             behind_both = all(self.agents[a].travel - self.travel[k] > cfg.join_pending_m
                               for a, k in ((target_agent, pending.target), (source_agent, pending.source)))
             if self.maps.map_of(target_agent) == self.maps.map_of(source_agent) or behind_both:
                 self._pending_joins.remove(pending)
                 continue
-            if not ahead or not cfg.join_confirm_spacing <= ahead[agent_id] <= cfg.join_pending_m:
+            if agent_id not in (target_agent, source_agent):
                 continue
             is_source = agent_id == source_agent
+            ahead = self.travel[key] - self.travel[pending.source if is_source else pending.target]
+            if not cfg.join_confirm_spacing <= ahead <= cfg.join_pending_m:
+                continue
             edges, refused = self._confirm_join(arrival, pending, upto=key + 1,
                                                 query_keys=[key] if is_source else [],
                                                 target_keys=[] if is_source else [key])
@@ -341,13 +342,14 @@ class SlamEngine:
         not tried again and the confirmations found before count; refused: a pair verified somewhere else than
         the join predicts, evidence against it. A wrong place that happens to align (a repetitive street, a view
         matched the wrong way round) does not line up along the sequence; loops within a map are checked by the
-        optimiser's robust kernel instead. Stateless but for the pairs tried, so a replay rebuilds the same graph."""
+        optimiser's robust kernel and the rotation check instead. Reads only the graph, the scans and the waiting
+        joins' bookkeeping, so the same arrival order rebuilds the same graph."""
         cfg = self._join_config
         target, source = pending.target, pending.source
         map_t, map_s = self.maps.map_of(self.nodes[target][0]), self.maps.map_of(self.nodes[source][0])
         if cfg.join_confirmations <= 0 or map_t == map_s:
             return [], False
-        D = self.graph.pose(target) @ pending.edge.T_target_source @ np.linalg.inv(self.graph.pose(source))  # source map -> target map
+        D = self._join_transform(pending)
         D_inv = np.linalg.inv(D)
         pairs = [(n, k) for k in query_keys for n in self._nearest_in(map_t, D @ self.graph.pose(k), upto)]
         pairs += [(n, k) for n in target_keys for k in self._nearest_in(map_s, D_inv @ self.graph.pose(n), upto)]
@@ -357,6 +359,10 @@ class SlamEngine:
             return self._confirm_pairs(arrival, pending, pairs, D)
         finally:
             self.timings.verification += time.perf_counter() - t0
+
+    def _join_transform(self, pending: "_PendingJoin") -> np.ndarray:
+        """The transform a waiting join implies: source map -> target map, at the current estimates."""
+        return self.graph.pose(pending.target) @ pending.edge.T_target_source @ np.linalg.inv(self.graph.pose(pending.source))
 
     def _contradicted(self, pending: "_PendingJoin") -> bool:
         """Whether another join waiting between the same two maps was verified somewhere else than this one
@@ -368,7 +374,7 @@ class SlamEngine:
         cfg = self._join_config
         target, source = pending.target, pending.source
         map_t, map_s = self.maps.map_of(self.nodes[target][0]), self.maps.map_of(self.nodes[source][0])
-        D = self.graph.pose(target) @ pending.edge.T_target_source @ np.linalg.inv(self.graph.pose(source))
+        D = self._join_transform(pending)
         rivals = []
         for other in self._pending_joins:
             if other is pending:
@@ -391,11 +397,11 @@ class SlamEngine:
             self._pending_joins = [p for p in self._pending_joins if p not in between]
         return bool(rivals)
 
-    def _spaced(self, agent_id: str, key: int, backwards_only: bool, n: int | None = None) -> list[int]:
+    def _spaced(self, agent_id: str, key: int, backwards_only: bool) -> list[int]:
         """Up to ``n`` keyframes of one agent nearest ``key`` in travel, each ``join_confirm_spacing`` from ``key``
         and from one another: only earlier ones, or on either side (``n``: twice the confirmations needed)."""
         cfg = self._join_config
-        n = 2 * cfg.join_confirmations if n is None else n
+        n = 2 * cfg.join_confirmations
         keys = [k for k in self.agents[agent_id].keys if k != key and (k < key or not backwards_only)]
         keys.sort(key=lambda k: abs(self.travel[k] - self.travel[key]))
         chosen: list[int] = []

@@ -19,7 +19,7 @@ import numpy as np
 from graph_store import slam_tables
 from graph_store.notify import Waiter
 from urbansg.core.records import AgentTransformRecord, KeyframePoseRecord, KeyframeRecord
-from graph_store.worker_lock import worker_lock
+from graph_store.worker_lock import lead
 from urbansg.core.errors import StaleLeaseError
 from urbansg.core.slam_config import SlamConfig
 from slam.engine import SlamEngine
@@ -139,20 +139,14 @@ class SlamWorker:
     def run(self, stop_event: threading.Event, wait: bool = False) -> None:
         """Run until ``stop_event`` is set, leading the store's SLAM role (``wait``: as a standby until it is
         free). A leader that lost its lease stops writing; with ``wait`` it goes back to standing by."""
-        while not stop_event.is_set():
-            with worker_lock(self.store, "slam", wait=wait, stop=stop_event) as lease:
-                if lease is None:
-                    return
-                self.lease = lease
-                try:
-                    self._loop(stop_event)
-                    return
-                except StaleLeaseError as exc:
-                    log.error("slam worker: %s", exc)
-                    if not wait:
-                        raise
-                finally:
-                    self.lease = None
+        lead(self.store, "slam", lambda lease: self._lead(lease, stop_event), wait=wait, stop=stop_event)
+
+    def _lead(self, lease, stop_event: threading.Event) -> None:
+        self.lease = lease
+        try:
+            self._loop(stop_event)
+        finally:
+            self.lease = None
 
     def _loop(self, stop_event: threading.Event) -> None:
         replayed = self.restore()
