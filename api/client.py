@@ -57,8 +57,10 @@ class QueryClient:
         finally:
             stream.cancel()
 
-    def sql(self, sql: str, *, max_rows: int = 1000, timeout_s: float = 10.0) -> QueryResult:
-        reply = self.stub.Sql(query_pb2.SqlRequest(sql=sql, max_rows=max_rows, timeout_s=timeout_s),
+    def sql(self, sql: str, *, max_rows: int = 1000, timeout_s: float = 10.0, min_revision: int = 0) -> QueryResult:
+        """``result.revision``: the graph revision the rows reflect; ``min_revision``: see query.proto."""
+        reply = self.stub.Sql(query_pb2.SqlRequest(sql=sql, max_rows=max_rows, timeout_s=timeout_s,
+                                                   min_revision=min_revision),
                               metadata=self.metadata, timeout=max(self.timeout_s, timeout_s + 5))
         return wire.sql_result_of(reply)
 

@@ -7,11 +7,13 @@ threshold and pushes them back into SQL as a label list, so it combines with k-n
 from __future__ import annotations
 
 import math
+import time
+
 from graph_store import queries as store_queries
 from urbansg.core.results import FindResult, NodeMatch, NodeQuery, QueryResult
 from urbansg.core.records import GraphEvent, NodeHistory
 from graph_store.scene_reads import current_revision
-from urbansg.core.errors import NotFoundError, ValidationError
+from urbansg.core.errors import NotFoundError, ReplicaLagError, ValidationError
 from urbansg.core.scene import Layer
 
 MAX_LIMIT = 100_000
@@ -56,6 +58,8 @@ def validate(query: NodeQuery) -> None:
         raise ValidationError("revision", "give either revision or at_time, not both")
     if query.revision is not None and query.revision < 0:
         raise ValidationError("revision", f"must be >= 0, got {query.revision}")
+    if query.min_revision is not None and query.min_revision < 0:
+        raise ValidationError("min_revision", f"must be >= 0, got {query.min_revision}")
     if query.at_time is not None:
         _finite("at_time", query.at_time)
     if not 1 <= query.limit <= MAX_LIMIT:
@@ -74,9 +78,31 @@ def resolve_revision(store, revision: int | None, at_time: float | None) -> int 
     return None
 
 
-def find_nodes(store, query: NodeQuery, embedder=None) -> FindResult:
-    """``embedder``: a TextEmbedder (default: the shared all-MiniLM-L6-v2), used only with ``text``."""
+def require_revision(store, wanted: int | None, field: str, wait_s: float = 0.0) -> None:
+    """A hot standby answers a graph revision only once it has replayed it: it waits up to ``wait_s`` for replay
+    to reach ``wanted``, then raises ReplicaLagError (UNAVAILABLE, with what it has and its lag) rather than
+    answer an older graph. A primary never waits: its newest revision is the newest there is (answers name it)."""
+    if not wanted or store.current_graph_revision() >= wanted:
+        return
+    if not store.replay_state().standby:
+        return
+    deadline = time.monotonic() + wait_s
+    while time.monotonic() < deadline:
+        time.sleep(min(0.05, max(0.0, deadline - time.monotonic())))
+        if store.current_graph_revision() >= wanted:
+            return
+    state = store.replay_state()
+    if state.revision < wanted:
+        raise ReplicaLagError(f"{field}: graph revision {wanted} is not replayed here yet ({state.describe()}); "
+                              "retry in a moment, or ask the primary", field=field)
+
+
+def find_nodes(store, query: NodeQuery, embedder=None, *, standby_wait_s: float = 0.0) -> FindResult:
+    """``embedder``: a TextEmbedder (default: the shared all-MiniLM-L6-v2), used only with ``text``;
+    ``standby_wait_s``: see require_revision."""
     validate(query)
+    require_revision(store, query.revision, "as_of_revision", standby_wait_s)
+    require_revision(store, query.min_revision, "min_revision", standby_wait_s)
     revision = resolve_revision(store, query.revision, query.at_time)
     with store.read() as conn:
         segment = None
@@ -136,7 +162,19 @@ def events_between(store, since_revision: int = 0, until_revision: int | None = 
     return store.events(since_revision, until_revision)
 
 
-def run_sql(store, sql: str, *, max_rows: int = 1000, timeout_s: float = 10.0) -> QueryResult:
+def events_answer(store, since_revision: int = 0, until_revision: int | None = None, *,
+                  standby_wait_s: float = 0.0) -> tuple[int, list[GraphEvent]]:
+    """(revision, events): every event of the revisions in (since_revision, revision], where revision is
+    ``until_revision`` (a standby waits for it: require_revision) or the newest one here, read first."""
+    events_between(store, since_revision, until_revision)  # the checks
+    require_revision(store, until_revision, "until_revision", standby_wait_s)
+    newest = store.current_graph_revision()
+    revision = newest if until_revision is None else min(until_revision, newest)
+    return revision, store.events(since_revision, max(revision, since_revision))
+
+
+def run_sql(store, sql: str, *, max_rows: int = 1000, timeout_s: float = 10.0, min_revision: int = 0,
+            standby_wait_s: float = 0.0) -> QueryResult:
     """Read-only SQL over the views, refusing writes and file access (graph_store.user_sql, docs/SECURITY.md)."""
     if not sql.strip():
         raise ValidationError("sql", "must not be empty")
@@ -144,7 +182,9 @@ def run_sql(store, sql: str, *, max_rows: int = 1000, timeout_s: float = 10.0) -
         raise ValidationError("max_rows", f"must be in 1..{MAX_LIMIT}, got {max_rows}")
     if not 0 < _finite("timeout_s", timeout_s) <= 300:
         raise ValidationError("timeout_s", f"must be in (0, 300] seconds, got {timeout_s}")
+    require_revision(store, min_revision, "min_revision", standby_wait_s)
     return store.user_sql().run(sql, max_rows=max_rows, timeout_s=timeout_s)
 
 
-__all__ = ["NodeQuery", "NodeMatch", "FindResult", "find_nodes", "node_history", "events_between", "run_sql"]
+__all__ = ["NodeQuery", "NodeMatch", "FindResult", "find_nodes", "node_history", "events_between", "events_answer", "run_sql",
+           "require_revision"]

@@ -29,10 +29,11 @@ class QueryServicer(query_pb2_grpc.QueryServiceServicer):
     poll_s = 0.1
     fallback_s = 5.0
 
-    def __init__(self, store, authenticator: Authenticator, stopping: threading.Event):
+    def __init__(self, store, authenticator: Authenticator, stopping: threading.Event, standby_wait_s: float = 0.0):
         self.store = store
         self.auth = authenticator
         self.stopping = stopping
+        self.standby_wait_s = standby_wait_s  # how long a hot standby waits for a revision it has not replayed
 
     def _authorise(self, context) -> None:
         if READ_SCOPE not in self.auth.of_context(context).scopes:
@@ -51,7 +52,8 @@ class QueryServicer(query_pb2_grpc.QueryServiceServicer):
 
     def FindNodes(self, request, context):
         self._authorise(context)
-        return wire.find_response(self._call(context, queries.find_nodes, self.store, wire.query_of(request)))
+        return wire.find_response(self._call(context, queries.find_nodes, self.store, wire.query_of(request),
+                                             standby_wait_s=self.standby_wait_s))
 
     def NodeHistory(self, request, context):
         self._authorise(context)
@@ -59,9 +61,9 @@ class QueryServicer(query_pb2_grpc.QueryServiceServicer):
 
     def Events(self, request, context):
         self._authorise(context)
-        events = self._call(context, queries.events_between, self.store, request.since_revision,
-                            request.until_revision or None)
-        return query_pb2.EventsResponse(events=[wire.event_message(e) for e in events])
+        revision, events = self._call(context, queries.events_answer, self.store, request.since_revision,
+                                      request.until_revision or None, standby_wait_s=self.standby_wait_s)
+        return query_pb2.EventsResponse(events=[wire.event_message(e) for e in events], revision=revision)
 
     def SubscribeEvents(self, request, context):
         self._authorise(context)
@@ -80,11 +82,14 @@ class QueryServicer(query_pb2_grpc.QueryServiceServicer):
     def Sql(self, request, context):
         self._authorise(context)
         result = self._call(context, queries.run_sql, self.store, request.sql, max_rows=request.max_rows or 1000,
-                            timeout_s=request.timeout_s or 10.0)
+                            timeout_s=request.timeout_s or 10.0, min_revision=request.min_revision,
+                            standby_wait_s=self.standby_wait_s)
         return wire.sql_message(result)
 
 
-def add_to_server(server: grpc.Server, store, authenticator: Authenticator, stopping: threading.Event) -> str:
+def add_to_server(server: grpc.Server, store, authenticator: Authenticator, stopping: threading.Event,
+                  standby_wait_s: float = 0.0) -> str:
     """Register the QueryService; returns its full name (for health and reflection)."""
-    query_pb2_grpc.add_QueryServiceServicer_to_server(QueryServicer(store, authenticator, stopping), server)
+    query_pb2_grpc.add_QueryServiceServicer_to_server(QueryServicer(store, authenticator, stopping, standby_wait_s),
+                                                      server)
     return query_pb2.DESCRIPTOR.services_by_name["QueryService"].full_name

@@ -14,7 +14,7 @@ def request_of(query: NodeQuery) -> query_pb2.FindNodesRequest:
                                      min_text_score=query.min_score, limit=query.limit, k=query.k or 0,
                                      radius=query.radius or 0.0, near_node=query.near_node or 0,
                                      near_node_distance=query.node_distance, as_of_revision=query.revision or 0,
-                                     as_of_time=query.at_time or 0.0)
+                                     as_of_time=query.at_time or 0.0, min_revision=query.min_revision or 0)
     if query.box is not None:
         msg.box.CopyFrom(query_pb2.Box2(min_x=query.box[0], min_y=query.box[1], max_x=query.box[2], max_y=query.box[3]))
     if query.near is not None:
@@ -30,7 +30,8 @@ def query_of(msg: query_pb2.FindNodesRequest) -> NodeQuery:
         radius=msg.radius if msg.radius != 0 else None, k=msg.k or None, near_node=msg.near_node or None,
         node_distance=msg.near_node_distance, layer=msg.layer or None, label=msg.label or None,
         text=msg.text or None, min_score=msg.min_text_score if msg.HasField("min_text_score") else 0.5,
-        revision=msg.as_of_revision or None, at_time=msg.as_of_time or None, limit=msg.limit or 1000)
+        revision=msg.as_of_revision or None, at_time=msg.as_of_time or None, limit=msg.limit or 1000,
+        min_revision=msg.min_revision or None)
 
 
 def _box_message(box: Box3) -> common_pb2.Box3D:
@@ -102,10 +103,11 @@ def history_of(msg: query_pb2.NodeHistoryResponse) -> NodeHistory:
 
 
 def sql_message(result: QueryResult) -> query_pb2.SqlResponse:
-    return query_pb2.SqlResponse(columns=list(result.columns), truncated=result.truncated, rows=[
+    return query_pb2.SqlResponse(columns=list(result.columns), truncated=result.truncated,
+                                 revision=result.revision or 0, rows=[
         query_pb2.SqlRow(cells=[exact_text(v) for v in row], nulls=[v is None for v in row]) for row in result.rows])
 
 
 def sql_result_of(msg: query_pb2.SqlResponse) -> QueryResult:
     rows = tuple(tuple(None if null else cell for cell, null in zip(r.cells, r.nulls)) for r in msg.rows)
-    return QueryResult(tuple(msg.columns), rows, msg.truncated)
+    return QueryResult(tuple(msg.columns), rows, msg.truncated, msg.revision)

@@ -27,13 +27,18 @@ def notify(conn: sa.Connection, channel: str) -> None:
 
 
 def _listening(store, channels):
-    """A psycopg connection of its own, listening on ``channels`` (PostgreSQL); None on DuckDB."""
+    """A psycopg connection of its own, listening on ``channels`` (PostgreSQL); None on DuckDB and on a hot
+    standby (notifications are not replicated and a standby cannot LISTEN: its readers poll)."""
     if store.dialect != "postgresql":
         return None
     raw = store.engine.raw_connection()
     conn = raw.driver_connection
     raw.detach()  # its own session for as long as it listens, never back into the pool
     conn.autocommit = True
+    if conn.execute("SELECT pg_is_in_recovery()").fetchone()[0]:
+        log.info("a hot standby cannot LISTEN: %s polled", ", ".join(channels))
+        conn.close()
+        return None
     for channel in channels:
         conn.execute(f"LISTEN {CHANNELS[channel]}")
     return conn

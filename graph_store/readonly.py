@@ -7,6 +7,7 @@ import sqlalchemy as sa
 
 from graph_store.engine import create_store_engine, dialect_of
 from graph_store.migrate import require_head
+from graph_store.scene_reads import current_revision
 from urbansg.core.errors import QueryFailedError, QueryTimeoutError, StoreError
 from urbansg.core.results import Geometry, QueryResult
 
@@ -26,19 +27,21 @@ def timeout_error(timeout_s: float, detail: str) -> QueryTimeoutError:
 
 
 def run_user_statement(conn: sa.Connection, sql: str, max_rows: int, timeout_s: float, dialect: str) -> QueryResult:
-    """Run ``sql`` on a connection already made read-only by the caller (a read-only engine or a checked SELECT)."""
+    """Run ``sql`` on a connection already made read-only by the caller (a read-only engine or a checked SELECT).
+    The graph revision is read first in the same snapshot (REPEATABLE READ on PostgreSQL; DuckDB's transaction)."""
     timer = None
     if dialect == "postgresql":
-        conn.exec_driver_sql("SET TRANSACTION READ ONLY")
+        conn.exec_driver_sql("SET TRANSACTION ISOLATION LEVEL REPEATABLE READ, READ ONLY")
         conn.exec_driver_sql(f"SET LOCAL statement_timeout = {int(timeout_s * 1000)}")
-    else:  # DuckDB has no statement timeout: interrupt the connection when the time is up
+    revision = current_revision(conn)
+    if dialect != "postgresql":  # DuckDB has no statement timeout: interrupt the connection when the time is up
         raw = conn.connection.driver_connection
         timer = threading.Timer(timeout_s, raw.interrupt)
         timer.start()
     try:
         result = conn.exec_driver_sql(sql)
         if not result.returns_rows:
-            return QueryResult((), (), False)
+            return QueryResult((), (), False, revision)
         columns = tuple(result.keys())
         spatial = _geometry_columns(conn, result.cursor.description, dialect)
         rows = result.fetchmany(max_rows + 1)
@@ -47,7 +50,8 @@ def run_user_statement(conn: sa.Connection, sql: str, max_rows: int, timeout_s: 
     finally:
         if timer is not None:
             timer.cancel()
-    return QueryResult(columns, tuple(_with_geometry(tuple(r), spatial) for r in rows[:max_rows]), len(rows) > max_rows)
+    return QueryResult(columns, tuple(_with_geometry(tuple(r), spatial) for r in rows[:max_rows]), len(rows) > max_rows,
+                       revision)
 
 
 def _geometry_columns(conn: sa.Connection, description, dialect: str) -> frozenset[int]:

@@ -328,6 +328,13 @@ class Store:
         with self.read() as conn:
             return scene_reads.revision_at_time(conn, t)
 
+    def replay_state(self):
+        """A ReplayState: primary or hot standby, the newest graph revision here, and the standby's lag."""
+        from graph_store.replica import replay_state
+
+        with self.read() as conn:
+            return replay_state(conn)
+
 
 def insert_pose_revision(conn: sa.Connection, cause: str, agents: Sequence[AgentTransformRecord],
                          keyframes: Sequence[KeyframePoseRecord], diagnostics: dict) -> int:

@@ -22,6 +22,7 @@ import sqlalchemy as sa
 from sqlalchemy.engine import make_url
 
 from graph_store.readonly import run_user_statement, user_error_of
+from graph_store.scene_reads import CURRENT_REVISION_SQL
 from urbansg.core.results import QueryResult
 from urbansg.core.errors import OverloadedError, SqlRefusedError, StoreError
 
@@ -100,8 +101,9 @@ def _declare_and_fetch(raw, sql: str, max_rows: int, timeout_s: float) -> QueryR
     import psycopg
 
     body = sql.strip().rstrip(";")
-    raw.execute("BEGIN READ ONLY")
+    raw.execute("BEGIN ISOLATION LEVEL REPEATABLE READ READ ONLY")  # one snapshot: the revision and the rows
     raw.execute(f"SET LOCAL statement_timeout = {max(1, int(timeout_s * 1000))}")
+    revision = raw.execute(CURRENT_REVISION_SQL).fetchone()[0]
     try:
         # binary=True sends it through the extended protocol: one statement only, and no parameter parsing
         raw.execute(f"DECLARE {CURSOR_NAME} NO SCROLL CURSOR FOR\n{body}\n", binary=True)
@@ -110,7 +112,7 @@ def _declare_and_fetch(raw, sql: str, max_rows: int, timeout_s: float) -> QueryR
         rows = cursor.fetchall()
     except psycopg.Error as exc:
         raise _postgres_error(exc, timeout_s) from exc
-    return QueryResult(columns, tuple(tuple(r) for r in rows[:max_rows]), len(rows) > max_rows)
+    return QueryResult(columns, tuple(tuple(r) for r in rows[:max_rows]), len(rows) > max_rows, revision)
 
 
 def _postgres_error(exc, timeout_s: float) -> Exception:

@@ -78,7 +78,7 @@ FLOORS = [
     ("urbansg.v1", 1), ("api.wire", 1), ("ingest.wire", 1), ("ingest.validate", 1), ("graph_store", 1), ("migrations", 1),
     ("slam.worker", 3), ("slam.export", 3), ("scenegraph.builder", 3), ("scenegraph.map_export", 3),
     ("ingest.writer", 3), ("ingest.servicers", 3), ("ingest.admission", 3), ("ingest.auth", 3), ("api.servicer", 3),
-    ("urbansg.server", 4), ("urbansg.workers", 4), ("urbansg.lifeline", 4), ("urbansg.procs", 4),
+    ("urbansg.server", 4), ("urbansg.workers", 4), ("urbansg.lifeline", 4), ("urbansg.procs", 4), ("urbansg.pgcluster", 4),
     ("urbansg.cli", 5), ("urbansg.cli_support", 5), ("urbansg.demo", 5), ("urbansg.topology", 5), ("urbansg.evaluation", 5), ("urbansg.viz", 5), ("urbansg.protogen", 5),
     ("slam.cli", 5), ("scenegraph.cli", 5), ("agent.cli", 5), ("api.cli", 5), ("urbansg.sources.sim.cli", 5),
     ("ingest.client", 2), ("ingest.transforms_client", 2), ("api", 2), ("agent", 2), ("slam", 2), ("scenegraph", 2),

@@ -20,10 +20,11 @@ from ingest.servicers import IngestCore, IngestServicer, TransformsServicer
 from urbansg.workers import WorkerSupervisor, scene_graph_builder, slam_worker
 from ingest.writer import IngestWriter
 from urbansg.core.config import ROLES, Settings
-from urbansg.core.errors import UrbansgError
+from urbansg.core.errors import ConfigError, UrbansgError
 from urbansg.v1 import ingest_pb2, ingest_pb2_grpc, transforms_pb2, transforms_pb2_grpc
 
 log = logging.getLogger(__name__)
+STANDBY_HEALTH = "urbansg.query.standby"  # SERVING: this query server reads a hot standby
 SERVICE_NAMES = (
     ingest_pb2.DESCRIPTOR.services_by_name["IngestService"].full_name,
     transforms_pb2.DESCRIPTOR.services_by_name["TransformsService"].full_name,
@@ -51,6 +52,10 @@ class IngestServer:
         self.store = store
         self.stopping = threading.Event()
         self.authenticator = authenticator_for(settings)
+        self.standby = store.replay_state().standby  # a PostgreSQL hot standby: read-only, queries only
+        if self.standby and set(settings.serve.roles) != {"query"}:
+            raise ConfigError(f"{store.url} is a hot standby (read-only, replaying its primary): it serves --roles "
+                              "query only; run ingest, slam and scenegraph against the primary")
         # before any untrusted call: DuckDB loses file access and gets its memory cap; user SQL gets its login
         store.confine_for_serving(settings.store.duckdb_memory_limit)
         store.user_sql(settings.query.sql_reader_url)
@@ -75,7 +80,8 @@ class IngestServer:
             self.service_names += SERVICE_NAMES
         if roles.runs("query"):  # shares this Store: DuckDB allows only one process to open the file for writing
             from api.servicer import add_to_server as add_query_service
-            self.service_names += (add_query_service(self.server, store, self.authenticator, self.stopping),)
+            self.service_names += (add_query_service(self.server, store, self.authenticator, self.stopping,
+                                                     settings.query.standby_wait_s),)
         health_pb2_grpc.add_HealthServicer_to_server(self.health, self.server)
         reflection.enable_server_reflection((*self.service_names, health.SERVICE_NAME, reflection.SERVICE_NAME),
                                             self.server)
@@ -96,6 +102,9 @@ class IngestServer:
         self.server.start()
         for name in ("", *self.service_names):
             self.health.set(name, health_pb2.HealthCheckResponse.SERVING)
+        if self.settings.serve.runs("query"):  # answers from a standby trail the primary by its replay lag
+            self.health.set(STANDBY_HEALTH, health_pb2.HealthCheckResponse.SERVING if self.standby
+                            else health_pb2.HealthCheckResponse.NOT_SERVING)
 
         def report_workers(all_alive: bool) -> None:  # overall health: NOT_SERVING while a hosted worker is down
             status = health_pb2.HealthCheckResponse
@@ -109,7 +118,8 @@ class IngestServer:
                                 status.SERVING if worker.leads else status.NOT_SERVING)
 
         self.supervisor = WorkerSupervisor(self.workers, self.stopping, report_workers, on_check=report_roles).start()
-        log.info("urbansg serving %s on port %d (%s)", ",".join(self.settings.serve.roles), self.port, self.store.url)
+        log.info("urbansg serving %s on port %d (%s%s)", ",".join(self.settings.serve.roles), self.port, self.store.url,
+                 ", a hot standby" if self.standby else "")
         return self
 
     def stop(self, grace_s: float = 10.0) -> None:

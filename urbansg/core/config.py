@@ -58,6 +58,9 @@ class QuerySettings(BaseModel):
     max_rows: int = Field(10_000, description="most rows returned by a read-only SQL query")
     sql_reader_url: str | None = Field(None, description="PostgreSQL login for user SQL (default: the store URL as "
                                                          "user urbansg_sql_reader, no password); see docs/SECURITY.md")
+    standby_wait_s: float = Field(2.0, ge=0.0, le=60.0,
+                                  description="on a hot standby, how long a query for a revision not replayed yet "
+                                              "waits for it before UNAVAILABLE (docs/DEPLOY.md)")
 
 
 class StoreSettings(BaseModel):

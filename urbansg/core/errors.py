@@ -72,6 +72,14 @@ class StaleLeaseError(StoreError):
     grpc_code = "ABORTED"
 
 
+class ReplicaLagError(StoreError):
+    """A standby has not replayed the graph revision asked for (yet): retry, or ask the primary. UNAVAILABLE."""
+
+    def __init__(self, message: str, field: str = ""):
+        super().__init__(message)
+        self.field = field
+
+
 class SchemaVersionError(StoreError):
     """The database is not at the migration head this code expects."""
 

@@ -49,6 +49,7 @@ class QueryResult:
     columns: tuple[str, ...]
     rows: tuple[tuple, ...]
     truncated: bool  # more rows existed than the limit
+    revision: int | None = None  # the graph revision the rows reflect (read in the statement's snapshot)
 
 
 @dataclass(frozen=True)
@@ -67,6 +68,7 @@ class NodeQuery:
     revision: int | None = None  # as of this graph revision
     at_time: float | None = None  # as of the newest revision created at or before this time (Unix s)
     limit: int = 1000
+    min_revision: int | None = None  # answer from a graph at least this new (a standby waits or says it lags)
 
 
 @dataclass(frozen=True)
