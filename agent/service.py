@@ -37,7 +37,8 @@ def stream_agent(address: str, agent_id: str, token: str | None, dataset: str, a
     offset = time_offset_s
     with AgentClient(address, agent_id, token) as client:
         registered = client.register(f"urbansg agent on {dataset} (agent {agent_index})")
-        follower = TransformsFollower(client.address, agent_id, token).start()  # the server it registered with
+        first = client.addresses.index(client.address)  # the server it registered with, then the other replicas
+        follower = TransformsFollower(client.addresses[first:] + client.addresses[:first], agent_id, token).start()
         sink = _OffsetOnFirstFrame(client, offset, n * NOMINAL_FRAME_PERIOD_S, config.projection.max_object_points,
                                    registered.limits.max_observations or 1000)
         try:

@@ -111,3 +111,26 @@ def all_edges(store) -> list[tuple]:
         attrs = r[6] if isinstance(r[6], dict) else json.loads(r[6] or "{}")
         out.append((int(r[0]), int(r[1]), int(r[2]), r[3], int(r[4]), None if r[5] is None else int(r[5]), attrs))
     return out
+
+
+def placement_times(store) -> list[tuple[int, float, float | None]]:
+    """(arrival, received_at, created_at of the first pose revision that placed it or None) per keyframe, in
+    arrival order: the keyframe-to-pose latency of a run (bench/fleet.py)."""
+    with store.read() as conn:
+        rows = conn.exec_driver_sql(
+            "SELECT k.arrival, k.received_at, min(r.created_at) FROM keyframes k "
+            "LEFT JOIN keyframe_poses p ON p.agent_id = k.agent_id AND p.seq = k.seq "
+            "LEFT JOIN pose_revisions r ON r.revision = p.revision "
+            "GROUP BY k.arrival, k.received_at ORDER BY k.arrival").all()
+    return [(int(a), float(t), None if placed is None else float(placed)) for a, t, placed in rows]
+
+
+def scene_graph_lags(store) -> list[tuple[int, float, float | None]]:
+    """(pose revision, its created_at, created_at of the first graph revision built on it or a later one, or None):
+    how long the scene graph trails the pose graph."""
+    with store.read() as conn:
+        rows = conn.exec_driver_sql(
+            "SELECT r.revision, r.created_at, min(g.created_at) FROM pose_revisions r "
+            "LEFT JOIN graph_revisions g ON g.pose_revision >= r.revision "
+            "GROUP BY r.revision, r.created_at ORDER BY r.revision").all()
+    return [(int(rev), float(t), None if built is None else float(built)) for rev, t, built in rows]

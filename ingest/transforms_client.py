@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import threading
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import grpc
@@ -24,13 +25,20 @@ class WorldTransform:
 
 
 class TransformsFollower:
-    """Background subscription; reconnects with backoff; ``close()`` ends it."""
+    """Background subscription; reconnects with backoff; ``close()`` ends it. ``address``: one server, or several
+    ingest replicas of one store ("a,b" or a sequence): a broken stream resubscribes on the next one, from the last
+    revision seen (``failovers`` counts the switches)."""
 
-    def __init__(self, address: str, agent_id: str, token: str | None, backoff_s: float = 0.5,
+    def __init__(self, address: str | Sequence[str], agent_id: str, token: str | None, backoff_s: float = 0.5,
                  max_backoff_s: float = 10.0) -> None:
         self.agent_id = agent_id
-        self._channel = channel_for(address, token)
-        self._stub = transforms_pb2_grpc.TransformsServiceStub(self._channel)
+        self.addresses = tuple(a.strip() for a in (address.split(",") if isinstance(address, str) else address)
+                               if a.strip())
+        if not self.addresses:
+            raise ValueError("no server address given")
+        self._token = token
+        self.failovers = 0
+        self._connect(0)
         self._latest: WorldTransform | None = None
         self._lock = threading.Lock()
         self._closing = threading.Event()
@@ -43,6 +51,18 @@ class TransformsFollower:
         self._thread.start()
         return self
 
+    def _connect(self, index: int) -> None:
+        self._index = index
+        self.address = self.addresses[index]
+        self._channel = channel_for(self.address, self._token)
+        self._stub = transforms_pb2_grpc.TransformsServiceStub(self._channel)
+
+    def _fail_over(self) -> None:
+        old = self._channel
+        self._connect((self._index + 1) % len(self.addresses))
+        self.failovers += 1
+        old.close()
+
     @property
     def latest(self) -> WorldTransform | None:
         with self._lock:
@@ -53,8 +73,9 @@ class TransformsFollower:
         while not self._closing.is_set():
             after = self.latest.revision if self.latest else 0
             try:
+                # waiting for a server that is down only makes sense when there is no other to try
                 self._call = self._stub.Subscribe(transforms_pb2.SubscribeTransformsRequest(
-                    after_revision=after, agent_ids=[self.agent_id]), wait_for_ready=True)
+                    after_revision=after, agent_ids=[self.agent_id]), wait_for_ready=len(self.addresses) == 1)
                 for revision in self._call:
                     self._on_revision(revision)
                     backoff = self._backoff[0]
@@ -64,6 +85,12 @@ class TransformsFollower:
                 if error.code() in (grpc.StatusCode.UNAUTHENTICATED, grpc.StatusCode.PERMISSION_DENIED):
                     log.error("transforms subscription refused: %s", error.details())
                     return
+                if len(self.addresses) > 1:
+                    log.info("transforms stream from %s broke (%s); following %s", self.address, error.code(),
+                             self.addresses[(self._index + 1) % len(self.addresses)])
+                    self._fail_over()
+                    if self._index != 0:  # straight on to the next; a pause only after a round of all of them
+                        continue
                 log.info("transforms stream broke (%s); retrying in %.1f s", error.code(), backoff)
             self._closing.wait(backoff)
             backoff = min(backoff * 2, self._backoff[1])

@@ -94,3 +94,34 @@ def test_the_client_fails_over_to_another_replica_when_its_server_is_sigkilled(r
         assert store.keyframe_counts() == {"a1": n}  # each stored once (the key is (agent, seq))
         for seq in (0, n // 2, n - 1):
             np.testing.assert_array_equal(store.get_keyframe("a1", seq).points(), _scan(seq))
+
+
+@pytest.mark.timeout(300)
+def test_the_transforms_follower_fails_over_to_another_replica(replicas, pg_url):
+    """An agent's transforms stream, given both replicas, resubscribes on the second when the first is SIGKILLed
+    and gets the revisions written after, from the one it saw last."""
+    from ingest.transforms_client import TransformsFollower
+    from urbansg.core.records import AgentTransformRecord
+
+    (first_process, first), (_, second) = replicas
+
+    def wait_for(follower, revision, timeout_s=30.0):
+        deadline = time.monotonic() + timeout_s
+        while (follower.latest is None or follower.latest.revision < revision) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        return follower.latest
+
+    with open_store(pg_url) as store:
+        store.register_agent("a1")
+        follower = TransformsFollower(f"{first},{second}", "a1", TOKENS["a1"]).start()
+        try:
+            one = store.write_pose_revision("test", [AgentTransformRecord("a1", "map-1", _pose(1.0))], [])
+            assert wait_for(follower, one).revision == one and follower.address == first
+            first_process.send_signal(signal.SIGKILL)
+            first_process.wait(30)
+            two = store.write_pose_revision("test", [AgentTransformRecord("a1", "map-1", _pose(2.0))], [])
+            latest = wait_for(follower, two)
+        finally:
+            follower.close()
+    assert latest.revision == two and latest.T_world_odom[0, 3] == 2.0
+    assert follower.failovers >= 1 and follower.address == second
