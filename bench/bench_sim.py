@@ -8,7 +8,7 @@ city, seed 14, 5x5 blocks, four 256x144 cameras) and, with --osm, on the Oxford 
 rotated by a BLAS matrix product, one ray per camera pixel, the actors' ray-casting scene rebuilt for every
 cast, surface normals for the camera rays. "now" is ``Simulation.frame``: the same LiDAR rays rotated without
 BLAS, camera masks from a coarse ray grid plus exact rays at label edges and inside the projected boxes of
-non-building objects (sim/camera.py; tests/sim/test_masks.py checks them against one ray per pixel), one actor
+non-building objects (sim/camera.py; tests/urbansg/sources/sim/test_masks.py checks them against one ray per pixel), one actor
 scene per frame.
 
 Run: .venv/bin/python bench/bench_sim.py [--frames N] [--osm PATH]

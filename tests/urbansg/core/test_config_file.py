@@ -14,7 +14,7 @@ import pytest
 from urbansg.core.config import Settings, default_settings, load_settings
 from urbansg.core.errors import ConfigError
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[3]
 FILE = """
 db = "duckdb:///from-file.duckdb"
 [serve]

@@ -25,7 +25,7 @@ from helpers import keyframe_record
 from urbansg.cli import app
 from urbansg.core.results import Geometry, QueryResult, format_result
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 finite = st.floats(allow_nan=False, allow_infinity=False)
 
 

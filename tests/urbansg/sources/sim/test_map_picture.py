@@ -1,5 +1,5 @@
 """map.png (viz/render.py): maps not joined are drawn apart, one panel (own frame) each, and say so; joined maps
-are drawn in one frame. (Here rather than in tests/viz: the demo's picture is part of the simulator showcase.)"""
+are drawn in one frame. (Here rather than in tests/urbansg/viz: the demo's picture is part of the simulator showcase.)"""
 from __future__ import annotations
 
 import sys
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from matplotlib.colors import to_hex
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "viz"))
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "viz"))
 
 
 @pytest.fixture()
