@@ -3,12 +3,14 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 
 import grpc
 
 from api import queries, wire
 from ingest.auth import Authenticator
 from urbansg.core.errors import UrbansgError
+from urbansg.core.metrics import ServerMetrics
 from urbansg.v1 import query_pb2, query_pb2_grpc
 
 log = logging.getLogger(__name__)
@@ -29,7 +31,9 @@ class QueryServicer(query_pb2_grpc.QueryServiceServicer):
     poll_s = 0.1
     fallback_s = 5.0
 
-    def __init__(self, store, authenticator: Authenticator, stopping: threading.Event, standby_wait_s: float = 0.0):
+    def __init__(self, store, authenticator: Authenticator, stopping: threading.Event, standby_wait_s: float = 0.0,
+                 metrics: ServerMetrics | None = None):
+        self.metrics = metrics or ServerMetrics()
         self.store = store
         self.auth = authenticator
         self.stopping = stopping
@@ -42,13 +46,20 @@ class QueryServicer(query_pb2_grpc.QueryServiceServicer):
 
     def _call(self, context, fn, *args, **kwargs):
         """Run ``fn``, answering the project's errors with the status urbansg.core.errors gives them (the field in
-        trailing metadata)."""
+        trailing metadata). Timed per function and outcome for the metrics."""
+        since, code = time.monotonic(), "OK"
         try:
             return fn(*args, **kwargs)
         except UrbansgError as exc:
+            code = exc.grpc_code
             if exc.grpc_code == "UNAVAILABLE":
                 log.warning("query failed in the store: %s", exc)
             _abort(context, getattr(grpc.StatusCode, exc.grpc_code), str(exc), exc.field)
+        except Exception:
+            code = "INTERNAL"
+            raise
+        finally:
+            self.metrics.queried(fn.__name__, code, time.monotonic() - since)
 
     def FindNodes(self, request, context):
         self._authorise(context)
@@ -88,8 +99,8 @@ class QueryServicer(query_pb2_grpc.QueryServiceServicer):
 
 
 def add_to_server(server: grpc.Server, store, authenticator: Authenticator, stopping: threading.Event,
-                  standby_wait_s: float = 0.0) -> str:
+                  standby_wait_s: float = 0.0, metrics: ServerMetrics | None = None) -> str:
     """Register the QueryService; returns its full name (for health and reflection)."""
-    query_pb2_grpc.add_QueryServiceServicer_to_server(QueryServicer(store, authenticator, stopping, standby_wait_s),
-                                                      server)
+    query_pb2_grpc.add_QueryServiceServicer_to_server(
+        QueryServicer(store, authenticator, stopping, standby_wait_s, metrics), server)
     return query_pb2.DESCRIPTOR.services_by_name["QueryService"].full_name

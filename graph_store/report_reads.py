@@ -134,3 +134,16 @@ def scene_graph_lags(store) -> list[tuple[int, float, float | None]]:
             "LEFT JOIN graph_revisions g ON g.pose_revision >= r.revision "
             "GROUP BY r.revision, r.created_at ORDER BY r.revision").all()
     return [(int(rev), float(t), None if built is None else float(built)) for rev, t, built in rows]
+
+
+def pipeline_backlog(store) -> tuple[int, int]:
+    """(keyframes stored that no pose revision has consumed yet, pose revisions no graph revision is built on yet):
+    what the SLAM worker and the builder still have to do (the operators' metrics)."""
+    latest = store.latest_pose_revision()
+    consumed = int(latest.diagnostics.get("consumed_arrival", 0)) if latest is not None else 0
+    with store.read() as conn:
+        unplaced = conn.execute(sa.text("SELECT count(*) FROM keyframes WHERE arrival > :c"), {"c": consumed}).scalar()
+        unbuilt = conn.exec_driver_sql(
+            "SELECT count(*) FROM pose_revisions WHERE revision > "
+            "(SELECT coalesce(max(pose_revision), 0) FROM graph_revisions)").scalar()
+    return int(unplaced), int(unbuilt)

@@ -23,6 +23,7 @@ from graph_store.driver_errors import refused_for_its_data, store_refusal
 from ingest.writer import IngestWriter
 from urbansg.core.config import IngestSettings
 from urbansg.core.errors import OverloadedError, UrbansgError, ValidationError
+from urbansg.core.metrics import ServerMetrics
 from urbansg.v1 import ingest_pb2, ingest_pb2_grpc, transforms_pb2, transforms_pb2_grpc
 
 log = logging.getLogger(__name__)
@@ -101,6 +102,11 @@ class IngestCore:
         return Answer(WRITE_CODES[outcome.status], outcome.message, duplicate=outcome.status is WriteStatus.DUPLICATE)
 
 
+def _kind(request) -> str:
+    """The payload's name for the metrics ("invalid": unparsable bytes)."""
+    return (request.WhichOneof("payload") or "none") if isinstance(request, ingest_pb2.IngestRequest) else "invalid"
+
+
 def _agent_field(request) -> str:
     return f"{request.WhichOneof('payload')}.agent_id"
 
@@ -111,11 +117,17 @@ def _deadline(context: grpc.ServicerContext, default_s: float) -> float:
 
 
 class IngestServicer(ingest_pb2_grpc.IngestServiceServicer):
-    def __init__(self, store: Store, core: IngestCore, authenticator: Authenticator, max_in_flight: int = 64):
+    def __init__(self, store: Store, core: IngestCore, authenticator: Authenticator, max_in_flight: int = 64,
+                 metrics: ServerMetrics | None = None):
         self.store = store
         self.core = core
         self.auth = authenticator
         self.max_in_flight = max_in_flight
+        self.metrics = metrics or ServerMetrics()
+
+    def _answered(self, request, answer: Answer, since: float) -> Answer:
+        self.metrics.answered(_kind(request), answer.code.name, answer.duplicate, time.monotonic() - since)
+        return answer
 
     def RegisterAgent(self, request, context):
         principal = self.auth.of_context(context)
@@ -142,8 +154,9 @@ class IngestServicer(ingest_pb2_grpc.IngestServiceServicer):
 
     def Submit(self, request, context):
         principal = self.auth.of_context(context)
-        answer = self.core.finish(self.core.start(request, principal),
-                                  _deadline(context, self.core.limits.server_deadline_s))
+        since = time.monotonic()
+        answer = self._answered(request, self.core.finish(self.core.start(request, principal),
+                                                          _deadline(context, self.core.limits.server_deadline_s)), since)
         if answer.code is not grpc.StatusCode.OK:
             _abort(context, answer)
         return answer.ack(request.request_id)
@@ -156,7 +169,8 @@ class IngestServicer(ingest_pb2_grpc.IngestServiceServicer):
             try:
                 for request in request_iterator:
                     # an unparsable message has no request_id: its ack carries 0, and the stream goes on
-                    pending.put((getattr(request, "request_id", 0), self.core.start(request, principal)))
+                    since = time.monotonic()
+                    pending.put((request, since, self.core.start(request, principal)))
             except Exception:  # noqa: BLE001 - the client went away or cancelled
                 pass
             finally:
@@ -164,8 +178,9 @@ class IngestServicer(ingest_pb2_grpc.IngestServiceServicer):
 
         threading.Thread(target=read_requests, name="ingest-stream-reader", daemon=True).start()
         while (item := pending.get()) is not None:
-            request_id, started = item
-            yield self.core.finish(started, _deadline(context, self.core.limits.server_deadline_s)).ack(request_id)
+            request, since, started = item
+            answer = self.core.finish(started, _deadline(context, self.core.limits.server_deadline_s))
+            yield self._answered(request, answer, since).ack(getattr(request, "request_id", 0))
 
 
 def _abort(context: grpc.ServicerContext, answer: Answer):

@@ -34,6 +34,11 @@ class IngestWriter:
         self._thread = threading.Thread(target=self._run, name="ingest-writer", daemon=True)
         self.commits = 0
 
+    @property
+    def depth(self) -> int:
+        """Records waiting to be written (the metrics' write-queue depth)."""
+        return self._queue.qsize()
+
     def start(self) -> "IngestWriter":
         self._thread.start()
         return self

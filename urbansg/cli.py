@@ -128,13 +128,14 @@ def serve_cmd(
                                               help="add or remove the scenegraph role"),
     tls_cert: Optional[str] = typer.Option(None, help="PEM certificate chain (serve TLS)"),
     tls_key: Optional[str] = typer.Option(None, help="PEM private key"),
+    metrics: Optional[str] = typer.Option(None, help="HOST:PORT of a Prometheus /metrics endpoint (serve.metrics)"),
 ) -> None:
     """Run the gRPC ingest server until SIGTERM/SIGINT (in-flight calls are drained)."""
     from urbansg.server import run_server
     from urbansg.core.config import load_settings
 
     settings = load_settings(db=db, listen=listen, tokens_file=tokens_file, insecure=insecure or None,
-                             tls_cert=tls_cert, tls_key=tls_key, serve={"roles": roles})
+                             tls_cert=tls_cert, tls_key=tls_key, serve={"roles": roles, "metrics": metrics})
     chosen = [r for r in settings.serve.roles if {"slam": slam, "scenegraph": scenegraph}.get(r) is not False]
     chosen += [r for r, on in (("slam", slam), ("scenegraph", scenegraph)) if on and r not in chosen]
     if not chosen:

@@ -20,7 +20,9 @@ from ingest.servicers import IngestCore, IngestServicer, TransformsServicer
 from urbansg.workers import WorkerSupervisor, scene_graph_builder, slam_worker
 from ingest.writer import IngestWriter
 from urbansg.core.config import ROLES, Settings
+from graph_store.report_reads import pipeline_backlog
 from urbansg.core.errors import ConfigError, UrbansgError
+from urbansg.core.metrics import ServerMetrics
 from urbansg.v1 import ingest_pb2, ingest_pb2_grpc, transforms_pb2, transforms_pb2_grpc
 
 log = logging.getLogger(__name__)
@@ -63,6 +65,8 @@ class IngestServer:
         self.writer = IngestWriter(store, limits.write_queue_size, limits.write_batch_max, limits.queue_wait_s) \
             if roles.runs("ingest") else None
         self.health = health.HealthServicer()
+        self.metrics = ServerMetrics()
+        self._metrics_http = None
         self.server = grpc.server(
             futures.ThreadPoolExecutor(max_workers=thread_pool_size(limits), thread_name_prefix="grpc"),
             interceptors=[AdmissionInterceptor(self.authenticator, limits)],
@@ -74,14 +78,15 @@ class IngestServer:
         self.service_names: tuple[str, ...] = ()
         if roles.runs("ingest"):  # the agents' side: their streams in, their transforms out
             ingest_pb2_grpc.add_IngestServiceServicer_to_server(
-                IngestServicer(store, IngestCore(self.writer, limits), self.authenticator), self.server)
+                IngestServicer(store, IngestCore(self.writer, limits), self.authenticator, metrics=self.metrics),
+                self.server)
             transforms_pb2_grpc.add_TransformsServiceServicer_to_server(
                 TransformsServicer(store, self.authenticator, self.stopping), self.server)
             self.service_names += SERVICE_NAMES
         if roles.runs("query"):  # shares this Store: DuckDB allows only one process to open the file for writing
             from api.servicer import add_to_server as add_query_service
             self.service_names += (add_query_service(self.server, store, self.authenticator, self.stopping,
-                                                     settings.query.standby_wait_s),)
+                                                     settings.query.standby_wait_s, self.metrics),)
         health_pb2_grpc.add_HealthServicer_to_server(self.health, self.server)
         reflection.enable_server_reflection((*self.service_names, health.SERVICE_NAME, reflection.SERVICE_NAME),
                                             self.server)
@@ -96,7 +101,42 @@ class IngestServer:
         if self.port == 0:
             raise UrbansgError(f"cannot listen on {settings.listen} (address in use or invalid)")
 
+    def _register_gauges(self) -> None:
+        """Read at scrape time: the write queue, what the workers still have to do, a standby's replay lag."""
+        if self.writer is not None:
+            self.metrics.gauge("urbansg_ingest_write_queue_depth", "records waiting to be written",
+                               lambda: self.writer.depth)
+
+        def backlog():
+            try:
+                unplaced, unbuilt = pipeline_backlog(self.store)
+            except Exception as exc:  # noqa: BLE001 - a scrape while the store is down reports no backlog
+                log.warning("metrics: cannot read the backlog (%s)", exc)
+                return
+            yield "urbansg_slam_unplaced_keyframes", "keyframes stored that no pose revision has placed yet", unplaced
+            yield "urbansg_builder_unapplied_pose_revisions", "pose revisions the scene graph is not built on yet", \
+                unbuilt
+            if self.standby:
+                state = self.store.replay_state()
+                yield ("urbansg_standby_replay_age_seconds", "age of the newest commit this standby has replayed",
+                       state.last_replay_age_s if state.last_replay_age_s is not None else float("nan"))
+        self.metrics.gauges(backlog)
+
+    def _serve_metrics(self) -> None:
+        from prometheus_client import start_http_server
+
+        host, _, port = self.settings.serve.metrics.rpartition(":")
+        try:
+            self._metrics_http, _ = start_http_server(int(port), host or "127.0.0.1", registry=self.metrics.registry)
+        except (OSError, ValueError) as exc:
+            raise ConfigError(f"serve.metrics: cannot serve metrics on {self.settings.serve.metrics!r} ({exc})") \
+                from exc
+        log.info("metrics on http://%s/metrics", self.settings.serve.metrics)
+
     def start(self) -> "IngestServer":
+        self._register_gauges()
+        if self.settings.serve.metrics:
+            self._serve_metrics()
         if self.writer is not None:
             self.writer.start()
         self.server.start()
@@ -126,6 +166,9 @@ class IngestServer:
         """Refuse new calls, let in-flight ones finish (up to grace_s), commit the queue, close the store."""
         self.health.enter_graceful_shutdown()
         self.stopping.set()
+        if self._metrics_http is not None:
+            self._metrics_http.shutdown()
+            self._metrics_http.server_close()
         self.server.stop(grace_s).wait()
         if self.supervisor is not None:  # no restarts from here on
             self.supervisor.stop()

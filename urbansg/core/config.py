@@ -78,6 +78,8 @@ class ServeSettings(BaseModel):
     roles: Annotated[tuple[Role, ...], NoDecode] = Field(
         ROLES, min_length=1, description="any of ingest (agents' streams and transforms), query, slam (the SLAM "
                                          "worker), scenegraph (the builder); comma-separated")
+    metrics: str | None = Field(None, description="HOST:PORT of a Prometheus /metrics endpoint (none when unset; "
+                                                  "docs/DEPLOY.md lists the metrics)")
 
     @field_validator("roles", mode="before")
     @classmethod
