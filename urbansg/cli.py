@@ -153,16 +153,26 @@ def query_cmd(
                                      help="table (rounded for reading; times exact) | csv | json (exact) | parquet"),
     out: Optional[str] = typer.Option(None, "--out", help="write to this file instead of standard output"),
     max_rows: Optional[int] = typer.Option(None, min=1, help="row limit (default: URBANSG_QUERY__MAX_ROWS)"),
+    server: Optional[str] = typer.Option(None, "--server", help="send it to the Sql call of a server at HOST:PORT "
+                                                                "(works while that server holds a DuckDB file)"),
+    token: Optional[str] = typer.Option(None, "--token", help="READ bearer token for --server (default: URBANSG_TOKEN)"),
 ) -> None:
-    """Run read-only SQL against the store (read-only transaction, statement timeout)."""
-    from graph_store.readonly import run_readonly_query
+    """Run read-only SQL against the store (read-only transaction, statement timeout), or through a server."""
     from urbansg.core.config import load_settings
     from urbansg.core.results import write_result
 
     output_checked(fmt, out)
     settings = load_settings(db=db)
-    result = run_readonly_query(settings.db, sql, max_rows=max_rows or settings.query.max_rows,
-                                timeout_s=settings.query.statement_timeout_s)
+    limits = {"max_rows": max_rows or settings.query.max_rows, "timeout_s": settings.query.statement_timeout_s}
+    if server:  # the cells come back as the server's exact text (query.proto SqlResponse)
+        from api.client import QueryClient
+
+        with QueryClient(server, token if token is not None else os.environ.get("URBANSG_TOKEN", "")) as client:
+            result = client.sql(sql, **limits)
+    else:
+        from graph_store.readonly import run_readonly_query
+
+        result = run_readonly_query(settings.db, sql, **limits)
     write_result(result, fmt.value, out, sys.stdout)
 
 
