@@ -200,6 +200,32 @@ def _wait_settled(db: str, n_keyframes: int, timeout_s: float) -> float:
     return time.monotonic()
 
 
+def _role_of(cmdline: str) -> str | None:
+    for mark, role in ((" cli slam ", "slam"), (" cli scenegraph ", "builder"), (" cli serve ", "ingest+query"),
+                       ("postgres", "database")):
+        if mark in f" {cmdline} ":
+            return role
+    return None
+
+
+def _cpu_by_role(pids) -> dict[str, float]:
+    """CPU seconds so far of the servers' processes by what they do, and of the PostgreSQL server (every backend:
+    this machine runs nothing else on it)."""
+    from urbansg.procs import cpu_by_command
+
+    return cpu_by_command([*pids, _postmaster_pid()], _role_of)
+
+
+def _postmaster_pid() -> int:
+    import psycopg
+
+    from bench.ingest import PG_ADMIN
+
+    with psycopg.connect(PG_ADMIN) as conn:
+        data = conn.execute("SHOW data_directory").fetchone()[0]
+    return int(Path(data, "postmaster.pid").read_text().split()[0])
+
+
 def _is_keyframe(raw: bytes) -> bool:
     from urbansg.v1 import ingest_pb2
 
@@ -217,8 +243,6 @@ def run_one(recording: dict, recording_path: Path, config: str, n_agents: int, p
     from graph_store import open_store
     from graph_store.migrate import upgrade_to_head
     from graph_store.report_reads import placement_times, scene_graph_lags
-    from urbansg.procs import tree_cpu_s
-
     drives = recording["drives"]
     lap_s = max(t for d in drives for t, _ in d) + 2.0
     keyframes_of = [sum(1 for _, raw in d if _is_keyframe(raw)) for d in drives]
@@ -236,7 +260,7 @@ def run_one(recording: dict, recording_path: Path, config: str, n_agents: int, p
         upgrade_to_head(db)
         pids, addresses, stop = _start_servers(config, db, folder)
         try:
-            cpu0, load0 = sum(tree_cpu_s(p) for p in pids), os.getloadavg()
+            cpu0, load0 = _cpu_by_role(pids), os.getloadavg()
             start_at = time.time() + 10.0 + 0.2 * len(vehicles)  # after every sender has made its variants
             context = mp.get_context("spawn")
             results = context.Queue()
@@ -254,7 +278,7 @@ def run_one(recording: dict, recording_path: Path, config: str, n_agents: int, p
             sent_end = max(a["done"] for a in agents)
             _wait_settled(db, n_keyframes, 300.0)
             settle_s = time.time() - sent_end
-            cpu = sum(tree_cpu_s(p) for p in pids) - cpu0
+            cpu = {role: seconds - cpu0.get(role, 0.0) for role, seconds in _cpu_by_role(pids).items()}
             load1 = os.getloadavg()
         finally:
             stop()
@@ -277,13 +301,19 @@ def run_one(recording: dict, recording_path: Path, config: str, n_agents: int, p
         "pose_s_by_quarter": [dict(zip(("keyframes", "p50", "p99"), (int(q[-1]) + 1, *_percentiles(
             [waits[i] for i in q], 50, 99)))) for q in quarters if len(q)],
         "graph_lag_s": _percentiles([None if b is None else b - t for _, t, b in lags], 50, 99),
-        "cpu_ms_per_keyframe": 1000 * cpu / max(1, n_keyframes), "settle_s": settle_s,
+        "cpu_ms_per_keyframe": 1000 * sum(v for k, v in cpu.items() if k != "database") / max(1, n_keyframes),
+        "cpu_ms_per_keyframe_by_role": {k: round(1000 * v / max(1, n_keyframes), 1) for k, v in sorted(cpu.items())},
+        "settle_s": settle_s,
         "load": [round(v, 2) for v in (*load0, *load1)],
     }
 
 
 def _fmt(v, unit="", digits=2):
     return "-" if v is None else f"{v:.{digits}f}{unit}"
+
+
+def _roles(row: dict) -> str:
+    return ", ".join(f"{k} {v:.0f}" for k, v in row.get("cpu_ms_per_keyframe_by_role", {}).items())
 
 
 def print_table(rows: list[dict]) -> None:
@@ -296,7 +326,7 @@ def print_table(rows: list[dict]) -> None:
               f"{r['keyframes_per_s']:.1f} | {_fmt(r['ack_ms'][0], ' ms', 0)} / {_fmt(r['ack_ms'][1], ' ms', 0)} | "
               f"{_fmt(p50, ' s')} / {_fmt(p99, ' s')} | {_fmt(None if p99 is None else p99 / REFERENCE_CADENCE_S, 'x')} | "
               f"{_fmt(r['graph_lag_s'][0], ' s')} / {_fmt(r['graph_lag_s'][1], ' s')} | "
-              f"{r['cpu_ms_per_keyframe']:.0f} ms | {r['unplaced']} | "
+              f"{r['cpu_ms_per_keyframe']:.0f} ms ({_roles(r)}) | {r['unplaced']} | "
               + ", ".join(f"{_fmt(q['p50'], ' s')}" for q in r["pose_s_by_quarter"]) + " |")
 
 

@@ -16,14 +16,14 @@ def register(app: typer.Typer) -> None:
                        ) -> None:
         """Keep the scene graph current under pose revisions and observations (restart-safe).
         One per store: a second one is refused, or waits with --wait."""
-        import logging
         import signal
         import threading
 
         from urbansg.core.config import load_settings
+        from urbansg.core.logs import configure_logging
 
-        logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
         settings = load_settings(db=db)
+        configure_logging(settings.log.level, settings.log.format)
         url = settings.db
         if once:
             from graph_store import open_store

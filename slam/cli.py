@@ -18,20 +18,20 @@ def register(app: typer.Typer) -> None:
                  ) -> None:
         """Run the collaborative SLAM worker until SIGTERM/SIGINT (restart-safe: it resumes from the store).
         One per store: a second one is refused, or waits with --wait."""
-        import logging
         import signal
         import threading
 
         from slam.worker import run_worker
         from urbansg.core.config import load_settings
+        from urbansg.core.logs import configure_logging
         from urbansg.lifeline import exit_with_parent
 
-        logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
         stop = threading.Event()
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, lambda *_: stop.set())
         exit_with_parent()  # when `urbansg serve` started this process
         settings = load_settings(db=db)
+        configure_logging(settings.log.level, settings.log.format)
         run_worker(settings, stop, settings.slam, wait)
 
     @export_app.command("trajectories")

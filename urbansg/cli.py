@@ -129,13 +129,16 @@ def serve_cmd(
     tls_cert: Optional[str] = typer.Option(None, help="PEM certificate chain (serve TLS)"),
     tls_key: Optional[str] = typer.Option(None, help="PEM private key"),
     metrics: Optional[str] = typer.Option(None, help="HOST:PORT of a Prometheus /metrics endpoint (serve.metrics)"),
+    log_level: Optional[str] = typer.Option(None, help="debug | info | warning | error (log.level)"),
+    log_format: Optional[str] = typer.Option(None, help="text | json: one JSON object per line (log.format)"),
 ) -> None:
     """Run the gRPC ingest server until SIGTERM/SIGINT (in-flight calls are drained)."""
     from urbansg.server import run_server
     from urbansg.core.config import load_settings
 
     settings = load_settings(db=db, listen=listen, tokens_file=tokens_file, insecure=insecure or None,
-                             tls_cert=tls_cert, tls_key=tls_key, serve={"roles": roles, "metrics": metrics})
+                             tls_cert=tls_cert, tls_key=tls_key, serve={"roles": roles, "metrics": metrics},
+                             log={"level": log_level, "format": log_format})
     chosen = [r for r in settings.serve.roles if {"slam": slam, "scenegraph": scenegraph}.get(r) is not False]
     chosen += [r for r, on in (("slam", slam), ("scenegraph", scenegraph)) if on and r not in chosen]
     if not chosen:

@@ -30,8 +30,14 @@ def _stat_fields(pid: int) -> list[str] | None:
 
 
 def tree_cpu_s(pid: int) -> float:
-    """CPU seconds (user + system) of a process and its live descendants, plus what its reaped children used
+    """CPU seconds (user + system) of a process and its live descendants, plus what their reaped children used
     (Linux /proc); 0 once it is gone."""
+    return cpu_by_command([pid], lambda _: "all").get("all", 0.0)
+
+
+def cpu_by_command(pids, classify) -> dict[str, float]:
+    """CPU seconds of the process trees of ``pids``, summed per ``classify(cmdline)`` (a name, or None to leave a
+    process out; its children are still walked); ``tree_cpu_s`` is the total of one tree."""
     import os
 
     tick = os.sysconf("SC_CLK_TCK")
@@ -39,15 +45,23 @@ def tree_cpu_s(pid: int) -> float:
     for entry in Path("/proc").iterdir():
         if entry.name.isdigit() and (fields := _stat_fields(int(entry.name))) is not None:
             children.setdefault(int(fields[1]), []).append(int(entry.name))
-    total, todo = 0.0, [pid]
+    totals: dict[str, float] = {}
+    todo = list(pids)
     while todo:
         current = todo.pop()
         fields = _stat_fields(current)
         if fields is None:
             continue
-        total += sum(int(v) for v in fields[11:15]) / tick  # utime, stime, cutime, cstime
+        try:
+            cmdline = Path(f"/proc/{current}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            cmdline = ""
+        name = classify(cmdline)
+        if name is not None:
+            # utime, stime, and what its reaped children used (they are no longer in /proc to be walked)
+            totals[name] = totals.get(name, 0.0) + sum(int(v) for v in fields[11:15]) / tick
         todo += children.get(current, [])
-    return total
+    return totals
 
 
 def free_port() -> int:

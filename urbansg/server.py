@@ -3,6 +3,7 @@ service, the hosted SLAM worker and scene-graph builder), health, reflection."""
 from __future__ import annotations
 
 import logging
+import os
 import signal
 import threading
 from concurrent import futures
@@ -22,6 +23,7 @@ from ingest.writer import IngestWriter
 from urbansg.core.config import ROLES, Settings
 from graph_store.report_reads import pipeline_backlog
 from urbansg.core.errors import ConfigError, UrbansgError
+from urbansg.core.logs import configure_logging
 from urbansg.core.metrics import ServerMetrics
 from urbansg.v1 import ingest_pb2, ingest_pb2_grpc, transforms_pb2, transforms_pb2_grpc
 
@@ -196,7 +198,9 @@ def _bind(server: grpc.Server, settings: Settings) -> int:
 
 def run_server(settings: Settings, *, upgrade: bool = False) -> None:
     """Serve until SIGTERM or SIGINT, then drain."""
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    configure_logging(settings.log.level, settings.log.format)
+    # the workers it starts as processes read their settings from the environment: the same logging for them
+    os.environ.update({"URBANSG_LOG__LEVEL": settings.log.level, "URBANSG_LOG__FORMAT": settings.log.format})
     if upgrade:
         upgrade_to_head(settings.db)
     store = open_store(settings.db)

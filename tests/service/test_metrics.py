@@ -114,3 +114,32 @@ def test_a_metrics_address_in_use_is_one_line(tmp_path):
                               timeout=120)
     assert done.returncode == 2 and "Traceback" not in done.stderr
     assert "serve.metrics" in done.stderr.strip().splitlines()[-1]
+
+
+def test_serve_logs_json_lines_that_parse(tmp_path):
+    """`--log-format json`: every line the server writes is one JSON object (a collector can read it)."""
+    import json
+
+    port = free_port()
+    log = open(tmp_path / "serve.log", "w")
+    process = subprocess.Popen([sys.executable, "-m", "urbansg.cli", "serve", "--db", f"duckdb:///{tmp_path / 's.duckdb'}",
+                                "--upgrade", "--insecure", "--roles", "ingest,query", "--listen", f"127.0.0.1:{port}",
+                                "--log-format", "json", "--log-level", "info"], stdout=log, stderr=subprocess.STDOUT)
+    try:
+        wait_healthy(f"127.0.0.1:{port}", process, 60)
+    finally:
+        process.terminate()
+        process.wait(30)
+        log.close()
+    lines = [line for line in (tmp_path / "serve.log").read_text().splitlines() if line.strip()]
+    records = [json.loads(line) for line in lines if line.startswith("{")]
+    assert records and len(records) == len(lines) - 1  # all but the "urbansg serving ..." line on stdout
+    assert {"time", "level", "logger", "message"} <= set(records[0])
+    assert any("serving ingest,query" in r["message"] for r in records)
+
+
+def test_a_bad_log_level_is_one_line(tmp_path):
+    done = subprocess.run([sys.executable, "-m", "urbansg.cli", "serve", "--db", f"duckdb:///{tmp_path / 's.duckdb'}",
+                           "--insecure", "--log-level", "loud"], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2 and "Traceback" not in done.stderr
+    assert "log.level" in done.stderr and len(done.stderr.strip().splitlines()) == 1

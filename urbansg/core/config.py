@@ -63,6 +63,11 @@ class QuerySettings(BaseModel):
                                               "waits for it before UNAVAILABLE (docs/DEPLOY.md)")
 
 
+class LogSettings(BaseModel):
+    level: Literal["debug", "info", "warning", "error"] = Field("info", description="the least severe level logged")
+    format: Literal["text", "json"] = Field("text", description="text lines, or one JSON object per line")
+
+
 class StoreSettings(BaseModel):
     duckdb_memory_limit: str = Field("4GB", description="DuckDB's memory cap in the server process (DuckDB's own "
                                                         "default is 80 % of RAM); spills to its temp directory beyond")
@@ -107,6 +112,7 @@ class Settings(BaseSettings):
     ingest: IngestSettings = IngestSettings()
     query: QuerySettings = QuerySettings()
     store: StoreSettings = StoreSettings()
+    log: LogSettings = LogSettings()
     agent: AgentConfig = AgentConfig()
     slam: SlamConfig = SlamConfig()
     scenegraph: SceneGraphConfig = SceneGraphConfig()
