@@ -61,9 +61,16 @@ def is_tls_failure(error: grpc.RpcError) -> bool:
     return any(mark in (error.details() or "") for mark in TLS_FAILURE_MARKS)
 
 
-def channel_for(address: str, token: str | None, root_certificates: bytes | None = None) -> grpc.Channel:
-    """A channel that sends the bearer token on every call; TLS when ``root_certificates`` (PEM) is given."""
-    options = [("grpc.max_send_message_length", 64 << 20), ("grpc.max_receive_message_length", 64 << 20)]
+KEEPALIVE_S = 30.0  # a vehicle's connection pings this often, so a dead link is noticed (the server allows >= 10 s)
+
+
+def channel_for(address: str, token: str | None, root_certificates: bytes | None = None,
+                keepalive_s: float = KEEPALIVE_S) -> grpc.Channel:
+    """A channel that sends the bearer token on every call; TLS when ``root_certificates`` (PEM) is given. It
+    pings the server every ``keepalive_s``, also between calls (a stream silent for minutes stays known alive)."""
+    options = [("grpc.max_send_message_length", 64 << 20), ("grpc.max_receive_message_length", 64 << 20),
+               ("grpc.keepalive_time_ms", int(keepalive_s * 1000)), ("grpc.keepalive_timeout_ms", 10_000),
+               ("grpc.keepalive_permit_without_calls", 1), ("grpc.http2.max_pings_without_data", 0)]
     if root_certificates is None:
         channel = grpc.insecure_channel(address, options=options)
     else:

@@ -76,7 +76,7 @@ class IngestServer:
             maximum_concurrent_rpcs=4 * thread_pool_size(limits),
             options=[("grpc.max_receive_message_length", limits.max_message_bytes),
                      ("grpc.max_send_message_length", limits.max_message_bytes),
-                     ("grpc.so_reuseport", 0)])
+                     ("grpc.so_reuseport", 0), *keepalive_options(limits)])
         self.service_names: tuple[str, ...] = ()
         if roles.runs("ingest"):  # the agents' side: their streams in, their transforms out
             ingest_pb2_grpc.add_IngestServiceServicer_to_server(
@@ -179,6 +179,14 @@ class IngestServer:
         if self.writer is not None:
             self.writer.stop()
         self.store.close()
+
+
+def keepalive_options(limits) -> list[tuple[str, int]]:
+    """Long-lived vehicle streams over mobile links: ping idle connections, and let the clients ping us."""
+    return [("grpc.keepalive_time_ms", int(limits.keepalive_s * 1000)), ("grpc.keepalive_timeout_ms", 20_000),
+            ("grpc.keepalive_permit_without_calls", 1),
+            ("grpc.http2.min_ping_interval_without_data_ms", int(limits.client_ping_min_s * 1000)),
+            ("grpc.http2.max_pings_without_data", 0)]
 
 
 def _bind(server: grpc.Server, settings: Settings) -> int:

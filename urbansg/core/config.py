@@ -51,6 +51,10 @@ class IngestSettings(BaseModel):
     write_queue_size: int = Field(512, description="messages waiting for the writer; beyond it RESOURCE_EXHAUSTED")
     write_batch_max: int = Field(64, description="messages committed together in one transaction")
     queue_wait_s: float = Field(0.5, description="how long a full write queue may block a caller before RESOURCE_EXHAUSTED")
+    keepalive_s: float = Field(60.0, gt=0, description="the server pings a connection idle this long (a vehicle that "
+                                                       "vanished without closing is dropped when no answer comes)")
+    client_ping_min_s: float = Field(10.0, gt=0, description="clients may ping this often (theirs: every "
+                                                             "30 s, ingest.client.KEEPALIVE_S); faster is refused")
 
 
 class QuerySettings(BaseModel):
