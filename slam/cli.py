@@ -7,6 +7,20 @@ from typing import Optional
 import typer
 
 
+def _graph_as_of(db: str | None, as_of: int | None):
+    """(revision, node versions, edge versions) of the store's graph as of ``as_of`` (default: current)."""
+    from graph_store import open_store
+    from urbansg.core.config import load_settings
+    from urbansg.core.errors import ValidationError
+
+    settings = load_settings(db=db)
+    with open_store(settings.db, read_only=True) as store:
+        current = store.current_graph_revision()
+        if as_of is not None and not 0 < as_of <= current:
+            raise ValidationError("--as-of", f"no graph revision {as_of} (the store has 1..{current})")
+        return as_of or current, store.nodes_as_of(as_of), store.edges_as_of(as_of)
+
+
 def register(app: typer.Typer) -> None:
     export_app = typer.Typer(no_args_is_help=True, help="export results from the store")
     app.add_typer(export_app, name="export")
@@ -48,6 +62,36 @@ def register(app: typer.Typer) -> None:
         paths["config"] = write_settings(settings, Path(out) / "config.json")
         for name, path in paths.items():
             typer.echo(f"{name}: {path}")
+
+    @export_app.command("dsg")
+    def export_dsg_cmd(db: Optional[str] = typer.Option(None, help="store URL (default: URBANSG_DB)"),
+                       out: str = typer.Option(..., help="output file (.json; Spark-DSG's own JSON format)"),
+                       as_of: Optional[int] = typer.Option(None, help="graph revision (default: current)")) -> None:
+        """Write the scene graph as a Spark-DSG DynamicSceneGraph (spark_dsg.DynamicSceneGraph.load reads it)."""
+        from scenegraph.dsg_export import build_dsg
+
+        revision, nodes, edges = _graph_as_of(db, as_of)
+        graph, result = build_dsg(nodes, edges, revision)
+        graph.save(out, include_mesh=False)
+        typer.echo(f"{out}: revision {result.revision}, nodes {result.nodes}, {result.edges} edges"
+                   + (f" ({result.shared_pairs} edges shared a pair with another and were merged)"
+                      if result.shared_pairs else ""))
+
+    @export_app.command("graph")
+    def export_graph_cmd(db: Optional[str] = typer.Option(None, help="store URL (default: URBANSG_DB)"),
+                         out: str = typer.Option(..., help="output file"),
+                         fmt: str = typer.Option("node-link", "--format", help="node-link (JSON) | graphml"),
+                         as_of: Optional[int] = typer.Option(None, help="graph revision (default: current)")) -> None:
+        """Write the scene graph for networkx (node-link JSON or GraphML; networkx reads both back)."""
+        from scenegraph.nx_export import build_networkx, write_networkx
+        from urbansg.core.errors import ValidationError
+
+        if fmt not in ("node-link", "graphml"):
+            raise ValidationError("--format", f"node-link or graphml, got {fmt!r}")
+        revision, nodes, edges = _graph_as_of(db, as_of)
+        graph = build_networkx(nodes, edges, revision)
+        write_networkx(graph, out, fmt)
+        typer.echo(f"{out}: revision {revision}, {graph.number_of_nodes()} nodes, {graph.number_of_edges()} edges")
 
     @export_app.command("semantic-map")
     def export_semantic_map_cmd(db: Optional[str] = typer.Option(None, help="store URL (default: URBANSG_DB)"),
