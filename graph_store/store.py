@@ -24,6 +24,7 @@ from graph_store.columns import POSE_FIELDS, box_columns, pose_columns, pose_fro
 from graph_store.engine import create_store_engine, dialect_of, duckdb_path, normalise_url
 from graph_store.migrate import require_head
 from graph_store.notify import Broadcast, notify
+from graph_store.worker_lock import advisory_key
 from urbansg.core.records import (
     AgentRecord, AgentTransformRecord, KeyframePoseRecord, KeyframeRecord, ObservationBatchRecord,
     PoseRevisionRecord, WriteOutcome, WriteStatus,
@@ -389,9 +390,19 @@ class _IngestPlan:
 
     def execute(self) -> list[WriteOutcome]:
         outcomes = [self._decide(item) for item in self.items]
+        if self.new_keyframes or self.new_batches:
+            self._take_commit_order()
         self._write_keyframes()
         self._write_batches()
         return outcomes
+
+    def _take_commit_order(self) -> None:
+        """The workers consume keyframes by ``arrival`` and observations by ``obs_id`` (sequence defaults) and go
+        on after the last one they saw, so a number must never become visible after a larger one. Several ingest
+        servers write at once on PostgreSQL: each takes this transaction lock before drawing numbers and holds it
+        to commit, so numbers are drawn in commit order (DuckDB has one writing process, serialised already)."""
+        if self.conn.dialect.name == "postgresql":
+            self.conn.execute(sa.text("SELECT pg_advisory_xact_lock(:key)"), {"key": advisory_key("ingest-order")})
 
     def _decide(self, item) -> WriteOutcome:
         if item.agent_id not in self.known_agents:
