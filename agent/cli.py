@@ -27,10 +27,19 @@ def register(app: typer.Typer) -> None:
         progress: bool = typer.Option(True, help="progress bar on stderr"),
         status_file: Optional[str] = typer.Option(None, help="keep this JSON file up to date with the run's progress "
                                                              "(frames, keyframes; for programs)"),
+        trajectory_out: Optional[str] = typer.Option(None, help="write the odometry of every frame to this file "
+                                                                "(T_odom_lidar, as kiss-icp does)"),
+        trajectory_format: str = typer.Option("tum", help="tum | kitti (+ FILE.times.txt) for --trajectory-out"),
     ) -> None:
         """Odometry, keyframes and open-vocabulary perception on each frame, streamed to --server."""
         from urbansg.core.agent_config import dump_config as dump
         from urbansg.core.config import load_settings
+        from urbansg.core.errors import ValidationError
+        from urbansg.sources.tum import TRAJECTORY_FORMATS
+
+        if trajectory_format not in TRAJECTORY_FORMATS:
+            raise ValidationError("--trajectory-format", f"one of {', '.join(TRAJECTORY_FORMATS)}, got "
+                                                         f"{trajectory_format!r}")
 
         config = load_settings().agent
         if dump_config:
@@ -43,6 +52,7 @@ def register(app: typer.Typer) -> None:
             det = make_detector(detector or default_detector_kind(dataset), onnx_model, onnx_prompts)
             summary = run(open_dataset(dataset, agent=agent_index), config, det, None, start_at, max_frames, progress,
                           status_file=status_file)
+            _write_trajectory(summary, trajectory_out, trajectory_format)
             typer.echo(_summary_line(agent_id, summary))
             return
         if not server:
@@ -53,6 +63,7 @@ def register(app: typer.Typer) -> None:
                               agent_index, config, detector, start_at, max_frames, time_offset, progress,
                               onnx_model, onnx_prompts, status_file=status_file)
         stats = report.client
+        _write_trajectory(report.summary, trajectory_out, trajectory_format)
         typer.echo(_summary_line(agent_id, report.summary) + f"; acked {stats.acked}, rejected {len(stats.rejected)}, "
                    f"reconnects {stats.reconnects}; time offset {report.time_offset_s:.1f} s; T_world_odom "
                    f"{'revision ' + str(report.world.revision) if report.world else 'not received yet'}")
@@ -62,6 +73,17 @@ def register(app: typer.Typer) -> None:
                         if first else "") + ("" if report.flushed else "; not all messages acknowledged"),
                         fg=typer.colors.RED, err=True)
             raise typer.Exit(1)
+
+
+def _write_trajectory(summary, path: str | None, fmt: str) -> None:
+    if path is None or not summary.trajectory:
+        return
+    import numpy as np
+
+    from urbansg.sources.tum import write_trajectory
+
+    write_trajectory(path, np.array([t for _, t, _ in summary.trajectory]),
+                     np.array([T for *_, T in summary.trajectory]), fmt)
 
 
 def _summary_line(agent_id: str, s) -> str:

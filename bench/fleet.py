@@ -226,6 +226,15 @@ def _postmaster_pid() -> int:
     return int(Path(data, "postmaster.pid").read_text().split()[0])
 
 
+def _slam_stages(diagnostics: list[dict], n_keyframes: int) -> dict[str, float]:
+    """The SLAM worker's own time per keyframe by stage (its revisions' timings_ms), and per batch in all."""
+    totals: dict[str, float] = {"batch": sum(d.get("batch_ms", 0.0) for d in diagnostics)}
+    for d in diagnostics:
+        for stage, ms in d.get("timings_ms", {}).items():
+            totals[stage] = totals.get(stage, 0.0) + ms
+    return {k: round(v / max(1, n_keyframes), 2) for k, v in sorted(totals.items(), key=lambda kv: -kv[1])}
+
+
 def _is_keyframe(raw: bytes) -> bool:
     from urbansg.v1 import ingest_pb2
 
@@ -242,7 +251,7 @@ def run_one(recording: dict, recording_path: Path, config: str, n_agents: int, p
     from bench.ingest import postgres_url
     from graph_store import open_store
     from graph_store.migrate import upgrade_to_head
-    from graph_store.report_reads import placement_times, scene_graph_lags
+    from graph_store.report_reads import placement_times, scene_graph_lags, slam_diagnostics
     drives = recording["drives"]
     lap_s = max(t for d in drives for t, _ in d) + 2.0
     keyframes_of = [sum(1 for _, raw in d if _is_keyframe(raw)) for d in drives]
@@ -285,6 +294,7 @@ def run_one(recording: dict, recording_path: Path, config: str, n_agents: int, p
         with open_store(db) as store:
             placed = placement_times(store)
             lags = scene_graph_lags(store)
+            slam = slam_diagnostics(store)
     finally:
         drop()
     first = min(a["first_send"] for a in agents)
@@ -304,6 +314,9 @@ def run_one(recording: dict, recording_path: Path, config: str, n_agents: int, p
         "cpu_ms_per_keyframe": 1000 * sum(v for k, v in cpu.items() if k != "database") / max(1, n_keyframes),
         "cpu_ms_per_keyframe_by_role": {k: round(1000 * v / max(1, n_keyframes), 1) for k, v in sorted(cpu.items())},
         "settle_s": settle_s,
+        "slam_ms_per_keyframe": _slam_stages(slam, n_keyframes),
+        "slam_loop_edges": sum(len(d.get("loop_edges", ())) for d in slam),
+        "slam_batches": len(slam),
         "load": [round(v, 2) for v in (*load0, *load1)],
     }
 

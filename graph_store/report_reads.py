@@ -147,3 +147,12 @@ def pipeline_backlog(store) -> tuple[int, int]:
             "SELECT count(*) FROM pose_revisions WHERE revision > "
             "(SELECT coalesce(max(pose_revision), 0) FROM graph_revisions)").scalar()
     return int(unplaced), int(unbuilt)
+
+
+def slam_diagnostics(store) -> list[dict]:
+    """Every pose revision's diagnostics (batch size, timings per stage, loop edges), oldest first."""
+    import json
+
+    with store.read() as conn:
+        rows = conn.exec_driver_sql("SELECT diagnostics FROM pose_revisions ORDER BY revision").all()
+    return [r[0] if isinstance(r[0], dict) else json.loads(r[0] or "{}") for r in rows]

@@ -50,15 +50,20 @@ def register(app: typer.Typer) -> None:
 
     @export_app.command("trajectories")
     def export_trajectories_cmd(db: Optional[str] = typer.Option(None, help="store URL (default: URBANSG_DB)"),
-                                out: str = typer.Option(..., help="output folder")) -> None:
-        """Write each agent's optimised trajectory (TUM) and the pose graph (g2o, integer keys)."""
+                                out: str = typer.Option(..., help="output folder"),
+                                fmt: str = typer.Option("tum", "--format", help="tum | kitti (+ AGENT.times.txt)")) -> None:
+        """Write each agent's optimised trajectory (TUM or KITTI) and the pose graph (g2o, integer keys)."""
         from graph_store import open_store
         from slam.export import export_trajectories
         from urbansg.core.config import load_settings, write_settings
+        from urbansg.core.errors import ValidationError
+        from urbansg.sources.tum import TRAJECTORY_FORMATS
 
+        if fmt not in TRAJECTORY_FORMATS:
+            raise ValidationError("--format", f"one of {', '.join(TRAJECTORY_FORMATS)}, got {fmt!r}")
         settings = load_settings(db=db)
         with open_store(settings.db, read_only=True) as store:
-            paths = export_trajectories(store, out, settings.slam)
+            paths = export_trajectories(store, out, settings.slam, fmt)
         paths["config"] = write_settings(settings, Path(out) / "config.json")
         for name, path in paths.items():
             typer.echo(f"{name}: {path}")

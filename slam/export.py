@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from urbansg.sources.tum import write_tum
+from urbansg.sources.tum import write_trajectory
 from graph_store import report_reads, slam_tables
 from urbansg.core.slam_config import SlamConfig
 from urbansg.core.geometry import tq_from_matrix
@@ -27,8 +27,9 @@ def _info_text(sigma_t: float, sigma_r: float) -> str:
     return " ".join(f"{info[i, j]:.6g}" for i in range(6) for j in range(i, 6))
 
 
-def export_trajectories(store, out_dir: str | Path, config: SlamConfig = SlamConfig()) -> dict[str, Path]:
-    """Write ``<agent>.tum`` per agent and ``pose_graph.g2o``; returns the written paths."""
+def export_trajectories(store, out_dir: str | Path, config: SlamConfig = SlamConfig(), fmt: str = "tum") -> dict[str, Path]:
+    """Write ``<agent>.tum`` (or ``<agent>.kitti`` + ``<agent>.times.txt``) per agent and ``pose_graph.g2o``;
+    returns the written paths."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     poses = slam_tables.latest_keyframe_poses(store)
@@ -42,8 +43,8 @@ def export_trajectories(store, out_dir: str | Path, config: SlamConfig = SlamCon
             per_agent[n.agent_id].append(n)
     for agent, agent_nodes in sorted(per_agent.items()):
         keys = [(n.agent_id, n.seq) for n in sorted(agent_nodes, key=lambda n: n.seq)]
-        written[agent] = out / f"{agent}.tum"
-        write_tum(written[agent], np.array([stamps[k] for k in keys]), np.array([poses[k] for k in keys]))
+        written[agent] = out / f"{agent}.{fmt}"
+        write_trajectory(written[agent], np.array([stamps[k] for k in keys]), np.array([poses[k] for k in keys]), fmt)
     written["g2o"] = _write_g2o(out / "pose_graph.g2o", nodes, poses, odom, slam_tables.loop_edges(store), config)
     return written
 

@@ -45,3 +45,27 @@ def write_tum(path: str | Path, stamps: np.ndarray, poses: np.ndarray) -> None:
         fh.write("# t x y z qx qy qz qw\n")
         for t, T, q in zip(stamps, poses, quats):
             fh.write(" ".join(repr(float(v)) for v in (t, *T[:3, 3], *q)) + "\n")
+
+
+def write_kitti(path: str | Path, stamps: np.ndarray, poses: np.ndarray) -> Path:
+    """KITTI odometry lines (the 3x4 [R|t] row-major, as kiss-icp and evo read them) at full precision, and the
+    stamps beside them in ``<stem>.times.txt`` (KITTI keeps times in a file of their own); returns that path."""
+    path = Path(path)
+    with open(path, "w") as fh:
+        for T in np.asarray(poses):
+            fh.write(" ".join(repr(float(v)) for v in T[:3, :4].reshape(-1)) + "\n")
+    times = path.with_name(path.stem + ".times.txt")
+    times.write_text("".join(f"{float(t)!r}\n" for t in stamps))
+    return times
+
+
+TRAJECTORY_FORMATS = ("tum", "kitti")
+
+
+def write_trajectory(path: str | Path, stamps: np.ndarray, poses: np.ndarray, fmt: str = "tum") -> None:
+    if fmt == "kitti":
+        write_kitti(path, stamps, poses)
+    elif fmt == "tum":
+        write_tum(path, stamps, poses)
+    else:
+        raise ValueError(f"trajectory format {fmt!r}: one of {', '.join(TRAJECTORY_FORMATS)}")
