@@ -100,10 +100,10 @@ def register(app: typer.Typer) -> None:
 
     @export_app.command("semantic-map")
     def export_semantic_map_cmd(db: Optional[str] = typer.Option(None, help="store URL (default: URBANSG_DB)"),
-                                out: str = typer.Option(..., help="output .ply file"),
+                                out: str = typer.Option(..., help="output file: .ply, .pcd (Open3D) or .las (laspy)"),
                                 as_of: Optional[int] = typer.Option(None, help="graph revision (default: current)"),
                                 voxel: float = typer.Option(0.2, help="keep one point per voxel and class (metres; 0: all)")) -> None:
-        """Write the map layer's semantic point cloud (world frame, coloured by class, class id per point) as PLY."""
+        """Write the map layer's semantic point cloud (world frame, coloured by class, class id per point)."""
         from graph_store import open_store
         from scenegraph.map_export import export_semantic_map
         from urbansg.core.config import load_settings, write_settings

@@ -14,7 +14,7 @@ import pytest
 from graph_store import open_store
 from urbansg.core.records import Box3
 
-spark_dsg = pytest.importorskip("spark_dsg", reason="spark-dsg is installed by make setup (the [dsg] extra)")
+spark_dsg = pytest.importorskip("spark_dsg", reason="spark-dsg is installed by make setup (the [export] extra)")
 
 
 def _city(url: str) -> tuple[int, int]:

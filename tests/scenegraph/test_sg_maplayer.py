@@ -145,3 +145,36 @@ def test_semantic_map_export_places_each_scan_at_its_node_pose(store, tmp_path):
     assert sorted(map(tuple, points.round(4))) == sorted([(0.0, 0.0, 0.0)] * 3 + [(10.0, 5.0, 0.0)] * 3)
     assert {tuple((np.asarray(cloud.colors)[i] * 255).round().astype(int)) for i in range(6)} == \
         {CLASS_COLOURS[CAR], CLASS_COLOURS[ROAD]}
+
+
+@pytest.mark.parametrize("suffix", ["pcd", "ply", "las"])
+def test_semantic_map_formats_read_back_with_their_own_libraries(store, tmp_path, suffix):
+    """PCD through Open3D's tensor I/O and PLY read back by it, LAS by laspy: positions and the class of every point."""
+    from scenegraph.map_export import ASPRS, export_semantic_map
+
+    store.register_agent("a1")
+    ingest(store, labelled_keyframes("a1", [0, 1]))
+    publish(store, {("a1", 0): pose(0, 0), ("a1", 1): pose(10, 5, 0.5)})
+    SceneGraphBuilder(store).step()
+    result = export_semantic_map(store, tmp_path / f"map.{suffix}", voxel_m=None)
+    if suffix == "las":
+        laspy = pytest.importorskip("laspy", reason="laspy is installed by make setup (the [export] extra)")
+        las = laspy.read(str(result.path))
+        points, classes = np.column_stack([las.x, las.y, las.z]), np.asarray(las.semantic_kitti)
+        assert list(las.classification) == [ASPRS.get(int(c), 1) for c in classes]
+    else:
+        import open3d as o3d
+
+        cloud = o3d.t.io.read_point_cloud(str(result.path))
+        points, classes = cloud.point.positions.numpy(), cloud.point.label.numpy().ravel()
+    got = sorted(zip(map(tuple, np.asarray(points).round(3)), classes.tolist()))
+    want = sorted([((0.0, 0.0, 0.0), c) for c in (CAR, ROAD, ROAD)] + [((10.0, 5.0, 0.0), c) for c in (CAR, ROAD, ROAD)])
+    assert got == want
+
+
+def test_semantic_map_refuses_an_unknown_suffix(store, tmp_path):
+    from scenegraph.map_export import export_semantic_map
+    from urbansg.core.errors import ValidationError
+
+    with pytest.raises(ValidationError, match=r"\.ply, \.pcd, \.las"):
+        export_semantic_map(store, tmp_path / "map.xyz", voxel_m=None)
