@@ -77,3 +77,25 @@ def pg_admin_connection():
         if os.environ.get("CI"):
             pytest.fail(message)
         pytest.skip(message)
+
+
+def write_scan_folder(folder, n: int = 6, seed: int = 3):
+    """A ``folder:`` dataset of ``n`` synthetic scans, cycling .bin / .pcd / .ply (the last two through Open3D), and
+    its timestamps.txt; returns (folder, scans, stamps)."""
+    import open3d as o3d
+
+    rng = np.random.default_rng(seed)
+    scans = [synthetic_keyframe(rng, 4000) for _ in range(n)]
+    folder.mkdir(parents=True)
+    for i, scan in enumerate(scans):
+        path = folder / f"{i:06d}{('.bin', '.pcd', '.ply')[i % 3]}"
+        if path.suffix == ".bin":
+            scan.tofile(path)
+            continue
+        cloud = o3d.t.geometry.PointCloud()
+        cloud.point.positions = o3d.core.Tensor(scan[:, :3].copy())
+        cloud.point.intensity = o3d.core.Tensor(scan[:, 3:4].copy())
+        assert o3d.t.io.write_point_cloud(str(path), cloud)
+    stamps = 1.7e9 + 0.1 * np.arange(n)
+    (folder / "timestamps.txt").write_text("".join(f"{float(t)!r}\n" for t in stamps))
+    return folder, scans, stamps

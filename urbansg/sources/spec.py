@@ -4,6 +4,7 @@
   sim:osm:PATH?seed=1                             world built from an OpenStreetMap file
   kitti:PATH                                      KITTI odometry sequence folder
   robotcar:PATH                                   Oxford Radar RobotCar session folder
+  folder:PATH                                     a folder of .bin / .pcd / .ply scans (+ timestamps.txt)
 
 Sim query keys (and keyword options, which win): seed, agents, frames, cameras, width, height, hfov,
 speed, corner_accel, stagger, blocks, nthreads, mask_stride, routes, rolling (1: the LiDAR sweep rolls with the
@@ -23,7 +24,7 @@ _FLOAT_KEYS = {"hfov", "speed", "stagger", "corner_accel"}
 
 @dataclass(frozen=True)
 class DatasetSpec:
-    kind: str  # "sim-procedural" | "sim-osm" | "kitti" | "robotcar"
+    kind: str  # "sim-procedural" | "sim-osm" | "kitti" | "robotcar" | "folder"
     path: str | None
     options: dict
 
@@ -49,11 +50,12 @@ def parse_spec(spec: str) -> DatasetSpec:
             return DatasetSpec("sim-procedural", None, options)
         if sub == "osm" and path:
             return DatasetSpec("sim-osm", path, options)
-    elif scheme in ("kitti", "robotcar") and rest:
+    elif scheme in ("kitti", "robotcar", "folder") and rest:
         if options:
             raise DatasetError(f"dataset spec {spec!r}: {scheme} takes no options")
         return DatasetSpec(scheme, rest, options)
-    raise DatasetError(f"dataset spec {spec!r}: expected sim:procedural, sim:osm:PATH, kitti:PATH or robotcar:PATH")
+    raise DatasetError(f"dataset spec {spec!r}: expected sim:procedural, sim:osm:PATH, kitti:PATH, robotcar:PATH or "
+                       "folder:PATH")
 
 
 @lru_cache(maxsize=4)
@@ -108,6 +110,10 @@ def open_agents(spec: str, **opts) -> tuple[FrameSource, ...]:
         from urbansg.sources.kitti import KittiSequence
 
         return (KittiSequence(parsed.path),)
+    if parsed.kind == "folder":
+        from urbansg.sources.folder import ScanFolder
+
+        return (ScanFolder(parsed.path),)
     from urbansg.sources.robotcar import RobotcarSequence
 
     return (RobotcarSequence(parsed.path),)
