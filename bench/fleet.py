@@ -201,9 +201,9 @@ def _wait_settled(db: str, n_keyframes: int, timeout_s: float) -> float:
 
 
 def _role_of(cmdline: str) -> str | None:
-    for mark, role in ((" cli slam ", "slam"), (" cli scenegraph ", "builder"), (" cli serve ", "ingest+query"),
-                       ("postgres", "database")):
-        if mark in f" {cmdline} ":
+    for mark, role in (("urbansg.cli slam ", "slam"), ("urbansg.cli scenegraph ", "builder"),
+                       ("urbansg.cli serve ", "ingest+query"), ("postgres", "database")):
+        if mark in f"{cmdline} ":
             return role
     return None
 

@@ -99,3 +99,45 @@ def write_scan_folder(folder, n: int = 6, seed: int = 3):
     stamps = 1.7e9 + 0.1 * np.arange(n)
     (folder / "timestamps.txt").write_text("".join(f"{float(t)!r}\n" for t in stamps))
     return folder, scans, stamps
+
+
+def write_pointcloud_bag(path, scans, stamps, *, ros1: bool = False, storage: str = "sqlite3",
+                         topic: str = "/points", fields: str = "xyzi"):
+    """A ROS bag of sensor_msgs/PointCloud2 messages written with rosbags (ROS 1 .bag, or a ROS 2 folder in sqlite3
+    or mcap storage); ``fields``: which of x, y, z, i the clouds carry (float32, 16-byte points)."""
+    from rosbags.typesys import Stores, get_typestore
+
+    typestore = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
+    types = typestore.types
+    PointField, Header = types["sensor_msgs/msg/PointField"], types["std_msgs/msg/Header"]
+    Time, PointCloud2 = types["builtin_interfaces/msg/Time"], types["sensor_msgs/msg/PointCloud2"]
+    names = {"x": "x", "y": "y", "z": "z", "i": "intensity"}
+    layout = [PointField(name=names[f], offset=4 * k, datatype=PointField.FLOAT32, count=1)
+              for k, f in enumerate("xyzi") if f in fields]
+
+    def message(scan, stamp, seq):
+        sec = int(stamp)
+        header = Header(seq=seq, stamp=Time(sec=sec, nanosec=int(round((stamp - sec) * 1e9))), frame_id="lidar") \
+            if ros1 else Header(stamp=Time(sec=sec, nanosec=int(round((stamp - sec) * 1e9))), frame_id="lidar")
+        data = np.ascontiguousarray(scan, dtype="<f4").view(np.uint8).reshape(-1)
+        return PointCloud2(header=header, height=1, width=len(scan), fields=layout, is_bigendian=False, point_step=16,
+                           row_step=16 * len(scan), data=data, is_dense=True)
+
+    if ros1:
+        from rosbags.rosbag1 import Writer
+
+        with Writer(path) as writer:
+            connection = writer.add_connection(topic, PointCloud2.__msgtype__, typestore=typestore)
+            for seq, (scan, stamp) in enumerate(zip(scans, stamps)):
+                writer.write(connection, int(stamp * 1e9), typestore.serialize_ros1(message(scan, stamp, seq),
+                                                                                    PointCloud2.__msgtype__))
+        return path
+    from rosbags.rosbag2 import StoragePlugin, Writer
+
+    plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
+    with Writer(path, version=9, storage_plugin=plugin) as writer:
+        connection = writer.add_connection(topic, PointCloud2.__msgtype__, typestore=typestore)
+        for seq, (scan, stamp) in enumerate(zip(scans, stamps)):
+            writer.write(connection, int(stamp * 1e9), typestore.serialize_cdr(message(scan, stamp, seq),
+                                                                               PointCloud2.__msgtype__))
+    return path

@@ -5,6 +5,7 @@
   kitti:PATH                                      KITTI odometry sequence folder
   robotcar:PATH                                   Oxford Radar RobotCar session folder
   folder:PATH                                     a folder of .bin / .pcd / .ply scans (+ timestamps.txt)
+  bag:PATH?topic=/points                          sensor_msgs/PointCloud2 of a ROS 1 .bag or a ROS 2 bag folder
 
 Sim query keys (and keyword options, which win): seed, agents, frames, cameras, width, height, hfov,
 speed, corner_accel, stagger, blocks, nthreads, mask_stride, routes, rolling (1: the LiDAR sweep rolls with the
@@ -24,7 +25,7 @@ _FLOAT_KEYS = {"hfov", "speed", "stagger", "corner_accel"}
 
 @dataclass(frozen=True)
 class DatasetSpec:
-    kind: str  # "sim-procedural" | "sim-osm" | "kitti" | "robotcar" | "folder"
+    kind: str  # "sim-procedural" | "sim-osm" | "kitti" | "robotcar" | "folder" | "bag"
     path: str | None
     options: dict
 
@@ -37,7 +38,7 @@ def parse_spec(spec: str) -> DatasetSpec:
             options[key] = int(value)
         elif key in _FLOAT_KEYS:
             options[key] = float(value)
-        elif key == "routes":
+        elif key in ("routes", "topic"):
             options[key] = value
         elif key == "trajectory":
             options.setdefault("trajectories", []).append(value)
@@ -45,17 +46,23 @@ def parse_spec(spec: str) -> DatasetSpec:
             raise DatasetError(f"dataset spec {spec!r}: unknown option {key!r}")
     scheme, _, rest = body.partition(":")
     if scheme == "sim":
+        if "topic" in options:
+            raise DatasetError(f"dataset spec {spec!r}: topic is a bag: option")
         sub, _, path = rest.partition(":")
         if sub == "procedural":
             return DatasetSpec("sim-procedural", None, options)
         if sub == "osm" and path:
             return DatasetSpec("sim-osm", path, options)
+    elif scheme == "bag" and rest:
+        if set(options) - {"topic"}:
+            raise DatasetError(f"dataset spec {spec!r}: bag takes only ?topic=")
+        return DatasetSpec("bag", rest, options)
     elif scheme in ("kitti", "robotcar", "folder") and rest:
         if options:
             raise DatasetError(f"dataset spec {spec!r}: {scheme} takes no options")
         return DatasetSpec(scheme, rest, options)
-    raise DatasetError(f"dataset spec {spec!r}: expected sim:procedural, sim:osm:PATH, kitti:PATH, robotcar:PATH or "
-                       "folder:PATH")
+    raise DatasetError(f"dataset spec {spec!r}: expected sim:procedural, sim:osm:PATH, kitti:PATH, robotcar:PATH, "
+                       "folder:PATH or bag:PATH")
 
 
 @lru_cache(maxsize=4)
@@ -110,6 +117,10 @@ def open_agents(spec: str, **opts) -> tuple[FrameSource, ...]:
         from urbansg.sources.kitti import KittiSequence
 
         return (KittiSequence(parsed.path),)
+    if parsed.kind == "bag":
+        from urbansg.sources.rosbag import BagScans
+
+        return (BagScans(parsed.path, parsed.options.get("topic")),)
     if parsed.kind == "folder":
         from urbansg.sources.folder import ScanFolder
 

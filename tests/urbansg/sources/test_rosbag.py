@@ -1,0 +1,61 @@
+"""Issue 17, item 4 (part): ROS bags in (``bag:PATH?topic=``): sensor_msgs/PointCloud2 from a ROS 1 bag and from
+ROS 2 bags in sqlite3 and MCAP storage, all written here with rosbags; bad bags in one line."""
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from helpers import synthetic_keyframe, write_pointcloud_bag
+from urbansg.sources.base import DatasetError
+from urbansg.sources.spec import open_dataset
+
+pytest.importorskip("rosbags", reason="rosbags is installed by make setup (the [ros] extra)")
+
+
+def _scans(n=4):
+    rng = np.random.default_rng(5)
+    return [synthetic_keyframe(rng, 3000) for _ in range(n)], 1.7e9 + 0.1 * np.arange(n) + 0.012345
+
+
+@pytest.mark.parametrize("kind", ["ros1", "sqlite3", "mcap"])
+def test_pointclouds_read_back_from_every_kind_of_bag(tmp_path, kind):
+    scans, stamps = _scans()
+    path = write_pointcloud_bag(tmp_path / ("drive.bag" if kind == "ros1" else "drive"), scans, stamps,
+                                ros1=kind == "ros1", storage=kind)
+    source = open_dataset(f"bag:{path}?topic=/points")
+    frames = list(source)
+    assert len(source) == len(frames) == len(scans)
+    for frame, scan, stamp in zip(frames, scans, stamps):
+        np.testing.assert_array_equal(frame.points, scan)
+        assert abs(frame.stamp - stamp) < 1e-6 and frame.cameras == ()
+    assert len(list(open_dataset(f"bag:{path}"))) == len(scans)  # the one PointCloud2 topic, unnamed
+
+
+def test_a_cloud_without_intensity_gets_zero(tmp_path):
+    scans, stamps = _scans(2)
+    path = write_pointcloud_bag(tmp_path / "drive", scans, stamps, fields="xyz")
+    frames = list(open_dataset(f"bag:{path}"))
+    np.testing.assert_array_equal(frames[0].points[:, :3], scans[0][:, :3])
+    assert not frames[0].points[:, 3].any()
+
+
+@pytest.mark.parametrize("damage, message", [
+    ("topic", "no PointCloud2 topic '/lidar'"), ("fields", "without field(s) z"), ("file", "not a readable ROS bag")])
+def test_bad_bags_are_one_line(tmp_path, damage, message):
+    scans, stamps = _scans(2)
+    if damage == "file":
+        spec = tmp_path / "broken.bag"
+        spec.write_text("not a bag\n")
+        spec = f"bag:{spec}"
+    else:
+        path = write_pointcloud_bag(tmp_path / "drive", scans, stamps, fields="xyi" if damage == "fields" else "xyzi")
+        spec = f"bag:{path}?topic=/lidar" if damage == "topic" else f"bag:{path}"
+    with pytest.raises(DatasetError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        list(open_dataset(spec))
+    done = subprocess.run([sys.executable, "-m", "urbansg.cli", "agent", "--agent-id", "a1", "--dry-run",
+                           "--no-progress", "--dataset", spec], capture_output=True, text=True, timeout=120)
+    assert done.returncode != 0 and "Traceback" not in done.stderr and message in done.stderr
+    assert len(done.stderr.strip().splitlines()) == 1

@@ -1,0 +1,91 @@
+"""ROS bags in: ``bag:PATH?topic=/points`` reads ``sensor_msgs/PointCloud2`` messages through the ``rosbags`` package
+from a ROS 1 ``.bag`` file or a ROS 2 bag folder (sqlite3 or MCAP storage).
+
+Without ``topic`` the bag must hold exactly one PointCloud2 topic. Points need float ``x``, ``y``, ``z`` fields;
+``intensity`` is kept when present (any numeric type), else 0; non-finite points (a non-dense cloud's holes) are
+dropped. Stamps are the messages' header stamps. No cameras, no ground truth. A missing topic, a cloud without x, y, z
+or a file rosbags cannot read is a one-line DatasetError saying which.
+"""
+from __future__ import annotations
+
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from urbansg.sources.base import DatasetError, Frame
+
+POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
+_NUMPY = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}  # sensor_msgs/PointField types
+
+
+def cloud_points(msg) -> np.ndarray:
+    """(N, 4) float32 x, y, z, intensity of a PointCloud2 message (finite points only)."""
+    fields = {f.name: f for f in msg.fields}
+    missing = [axis for axis in ("x", "y", "z") if axis not in fields]
+    if missing:
+        raise DatasetError(f"PointCloud2 without field(s) {', '.join(missing)} (fields: {', '.join(fields) or 'none'})")
+    wanted = [n for n in ("x", "y", "z", "intensity") if n in fields]
+    order = ">" if msg.is_bigendian else "<"
+    for name in wanted:
+        if fields[name].datatype not in _NUMPY:
+            raise DatasetError(f"PointCloud2 field {name!r} has unknown datatype {fields[name].datatype}")
+    dtype = np.dtype({"names": wanted, "formats": [order + _NUMPY[fields[n].datatype] for n in wanted],
+                      "offsets": [fields[n].offset for n in wanted], "itemsize": msg.point_step})
+    raw = np.asarray(msg.data, dtype=np.uint8)
+    rows = raw[: msg.height * msg.row_step].reshape(msg.height, msg.row_step)[:, : msg.width * msg.point_step]
+    cloud = np.ascontiguousarray(rows).view(dtype).reshape(-1)
+    out = np.zeros((len(cloud), 4), np.float32)
+    for i, name in enumerate(wanted):
+        out[:, i] = cloud[name]
+    return out[np.all(np.isfinite(out[:, :3]), axis=1)]
+
+
+class BagScans:
+    def __init__(self, path: str | Path, topic: str | None = None, agent_id: str | None = None):
+        self.path = Path(path)
+        self.name = f"bag:{self.path.name}"
+        self.agent_id = agent_id or f"bag_{self.path.stem}"
+        with self._reader() as reader:
+            clouds = sorted({c.topic for c in reader.connections if c.msgtype == POINTCLOUD2})
+            if topic is None and len(clouds) != 1:
+                raise DatasetError(f"{self.name}: {len(clouds)} PointCloud2 topics ({', '.join(clouds) or 'none'}); "
+                                   "choose one with ?topic=")
+            self.topic = topic or clouds[0]
+            if self.topic not in clouds:
+                raise DatasetError(f"{self.name}: no PointCloud2 topic {self.topic!r} (PointCloud2 topics: "
+                                   f"{', '.join(clouds) or 'none'})")
+            self._count = sum(c.msgcount for c in reader.connections if c.topic == self.topic)
+
+    @contextmanager
+    def _reader(self):
+        from rosbags.highlevel import AnyReader, AnyReaderError
+        from rosbags.typesys import Stores, get_typestore
+
+        if not self.path.exists():
+            raise DatasetError(f"{self.name}: no such file or folder")
+        try:
+            reader = AnyReader([self.path], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
+            reader.open()
+        except (AnyReaderError, OSError, ValueError) as exc:
+            raise DatasetError(f"{self.name}: not a readable ROS bag ({exc})") from None
+        try:
+            yield reader
+        finally:
+            reader.close()
+
+    def __len__(self) -> int:
+        return self._count
+
+    def __iter__(self) -> Iterator[Frame]:
+        with self._reader() as reader:
+            connections = [c for c in reader.connections if c.topic == self.topic]
+            for index, (connection, _, raw) in enumerate(reader.messages(connections=connections)):
+                msg = reader.deserialize(raw, connection.msgtype)
+                try:
+                    points = cloud_points(msg)
+                except DatasetError as exc:
+                    raise DatasetError(f"{self.name} {self.topic} message {index}: {exc}") from None
+                stamp = msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
+                yield Frame(self.agent_id, index, float(stamp), points, None, (), None, None)
