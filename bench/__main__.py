@@ -28,6 +28,7 @@ BENCHMARKS: dict[str, list[str]] = {
     "query": [],
     "demo": [],
     "load": ["--seconds", "120"],  # the 10-minute run: python -m bench.load --seconds 600
+    "text": [],
     "fleet": [],  # 3 / 10 / 30 agents x one server / 1 / 2 ingest replicas (records the drives first if needed)
 }
 # smaller sizes for a quick look (--quick): same code paths, minutes instead of tens of minutes
@@ -41,6 +42,7 @@ QUICK: dict[str, list[str]] = {
     "query": ["--versions", "200000", "--queries", "100"],
     "demo": ["--frames", "200"],
     "load": ["--seconds", "20"],
+    "text": ["--repeats", "20"],
     "fleet": ["--agents", "3", "--configs", "one,r2"],
 }
 
