@@ -6,8 +6,9 @@ STAMP  := $(VENV)/.installed
 PROTOS := $(wildcard proto/urbansg/v1/*.proto)
 STUBS  := urbansg/v1/ingest_pb2.py
 DATA   ?= $(abspath ../shared/data)
+BUF    := .tools/node_modules/.bin/buf
 
-.PHONY: setup system system-postgres system-test proto demo test test-faults bench clean
+.PHONY: setup system system-postgres system-test proto proto-check demo test test-faults bench clean
 
 setup: system $(STAMP) $(STUBS)
 
@@ -18,7 +19,14 @@ system-postgres:
 	@bash scripts/setup-system.sh --postgres
 
 system-test:
-	@bash scripts/setup-system.sh --postgres --browser
+	@bash scripts/setup-system.sh --postgres --browser --node
+
+# buf (from npm) lints the wire contract and checks it against the released one (tests/test_proto_contract.py)
+$(BUF):
+	npm install --prefix .tools --no-audit --no-fund --silent @bufbuild/buf@1.76.0
+
+proto-check: $(BUF)
+	$(BUF) lint && $(BUF) breaking --against proto/releases/urbansg-v1.json
 
 $(STAMP): pyproject.toml constraints.txt setup.py
 	$(PYTHON) -m venv $(VENV)
@@ -37,7 +45,7 @@ proto: $(STAMP)
 demo: setup
 	$(BIN)/urbansg demo
 
-test: setup system-test
+test: setup system-test $(BUF)
 	URBANSG_DATA=$${URBANSG_DATA:-$(DATA)} $(BIN)/python -m pytest -m "not faults"
 
 # the long fault-injection suite (SIGKILL cycles, disk full, read-only file system, load): CI runs it after `make test`
@@ -48,4 +56,4 @@ bench: setup system-postgres
 	$(BIN)/python -m bench
 
 clean:
-	rm -rf $(VENV) urbansg/v1 demo-out .pytest_cache
+	rm -rf $(VENV) urbansg/v1 demo-out .pytest_cache .tools

@@ -3,15 +3,18 @@
 #   libusb-1.0-0, libgomp1  : shared libraries open3d loads
 #   postgresql-<major>-postgis-3 : PostGIS for the running PostgreSQL server (only with --postgres)
 #   chromium, chromium-driver    : headless browser for the HTML viewer's tests (only with --browser)
+#   npm (and nodejs)             : installs buf, the wire contract's linter (only with --node)
 set -euo pipefail
 
 want_postgres=0
 want_browser=0
+want_node=0
 for arg in "$@"; do
   case "$arg" in
     --postgres) want_postgres=1 ;;
     --browser) want_browser=1 ;;
-    *) echo "setup-system: unknown option $arg (use --postgres, --browser)" >&2; exit 2 ;;
+    --node) want_node=1 ;;
+    *) echo "setup-system: unknown option $arg (use --postgres, --browser, --node)" >&2; exit 2 ;;
   esac
 done
 
@@ -24,6 +27,10 @@ done
 
 if [ "$want_browser" = 1 ]; then
   for pkg in chromium chromium-driver; do dpkg -s "$pkg" >/dev/null 2>&1 || missing+=("$pkg"); done
+fi
+
+if [ "$want_node" = 1 ] && ! command -v npm >/dev/null 2>&1; then
+  missing+=(npm)
 fi
 
 pg_ready() { pg_isready -q -h 127.0.0.1 -p 5432 2>/dev/null; }
