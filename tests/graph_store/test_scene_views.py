@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import sqlalchemy as sa
 
 from urbansg.core.records import AgentTransformRecord, Box3, KeyframePoseRecord
 from helpers import keyframe_record, observation_batch
