@@ -104,7 +104,8 @@ def write_scan_folder(folder, n: int = 6, seed: int = 3):
 def write_pointcloud_bag(path, scans, stamps, *, ros1: bool = False, storage: str = "sqlite3",
                          topic: str = "/points", fields: str = "xyzi"):
     """A ROS bag of sensor_msgs/PointCloud2 messages written with rosbags (ROS 1 .bag, or a ROS 2 folder in sqlite3
-    or mcap storage); ``fields``: which of x, y, z, i the clouds carry (float32, 16-byte points)."""
+    or mcap storage), or with ``storage="mcap-file"`` a standalone .mcap written with mcap-ros2-support; ``fields``:
+    which of x, y, z, i the clouds carry (float32, 16-byte points)."""
     from rosbags.typesys import Stores, get_typestore
 
     typestore = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
@@ -123,6 +124,23 @@ def write_pointcloud_bag(path, scans, stamps, *, ros1: bool = False, storage: st
         return PointCloud2(header=header, height=1, width=len(scan), fields=layout, is_bigendian=False, point_step=16,
                            row_step=16 * len(scan), data=data, is_dense=True)
 
+    if storage == "mcap-file":
+        from mcap_ros2.writer import Writer
+
+        with open(path, "wb") as f:
+            writer = Writer(f)
+            schema = writer.register_msgdef(PointCloud2.__msgtype__,
+                                            typestore.generate_msgdef(PointCloud2.__msgtype__, ros_version=2)[0])
+            for seq, (scan, stamp) in enumerate(zip(scans, stamps)):
+                msg = message(scan, stamp, seq)
+                writer.write_message(topic, schema, {
+                    "header": {"stamp": {"sec": msg.header.stamp.sec, "nanosec": msg.header.stamp.nanosec},
+                               "frame_id": "lidar"},
+                    "height": 1, "width": msg.width, "is_bigendian": False, "point_step": 16, "row_step": msg.row_step,
+                    "fields": [{"name": f.name, "offset": f.offset, "datatype": f.datatype, "count": 1} for f in layout],
+                    "data": msg.data.tobytes(), "is_dense": True}, log_time=int(stamp * 1e9))
+            writer.finish()
+        return path
     if ros1:
         from rosbags.rosbag1 import Writer
 

@@ -1,5 +1,6 @@
-"""ROS bags in: ``bag:PATH?topic=/points`` reads ``sensor_msgs/PointCloud2`` messages through the ``rosbags`` package
-from a ROS 1 ``.bag`` file or a ROS 2 bag folder (sqlite3 or MCAP storage).
+"""ROS bags in: ``bag:PATH?topic=/points`` reads ``sensor_msgs/PointCloud2`` messages from a ROS 1 ``.bag`` file or a
+ROS 2 bag folder (sqlite3 or MCAP storage) through the ``rosbags`` package, and from a standalone ``.mcap`` file
+(ROS 2 messages, as Foxglove and ``ros2 bag`` write them) through ``mcap`` and ``mcap-ros2-support``.
 
 Without ``topic`` the bag must hold exactly one PointCloud2 topic. Points need float ``x``, ``y``, ``z`` fields;
 ``intensity`` is kept when present (any numeric type), else 0; non-finite points (a non-dense cloud's holes) are
@@ -33,7 +34,8 @@ def cloud_points(msg) -> np.ndarray:
             raise DatasetError(f"PointCloud2 field {name!r} has unknown datatype {fields[name].datatype}")
     dtype = np.dtype({"names": wanted, "formats": [order + _NUMPY[fields[n].datatype] for n in wanted],
                       "offsets": [fields[n].offset for n in wanted], "itemsize": msg.point_step})
-    raw = np.asarray(msg.data, dtype=np.uint8)
+    raw = np.frombuffer(msg.data, np.uint8) if isinstance(msg.data, (bytes, bytearray, memoryview)) \
+        else np.asarray(msg.data, dtype=np.uint8)
     rows = raw[: msg.height * msg.row_step].reshape(msg.height, msg.row_step)[:, : msg.width * msg.point_step]
     cloud = np.ascontiguousarray(rows).view(dtype).reshape(-1)
     out = np.zeros((len(cloud), 4), np.float32)
@@ -47,16 +49,43 @@ class BagScans:
         self.path = Path(path)
         self.name = f"bag:{self.path.name}"
         self.agent_id = agent_id or f"bag_{self.path.stem}"
+        self._mcap = self.path.is_file() and self.path.suffix.lower() == ".mcap"
+        counts = self._mcap_counts() if self._mcap else self._bag_counts()
+        clouds = sorted(counts)
+        if topic is None and len(clouds) != 1:
+            raise DatasetError(f"{self.name}: {len(clouds)} PointCloud2 topics ({', '.join(clouds) or 'none'}); "
+                               "choose one with ?topic=")
+        self.topic = topic or clouds[0]
+        if self.topic not in clouds:
+            raise DatasetError(f"{self.name}: no PointCloud2 topic {self.topic!r} (PointCloud2 topics: "
+                               f"{', '.join(clouds) or 'none'})")
+        self._count = counts[self.topic]
+
+    def _bag_counts(self) -> dict[str, int]:
         with self._reader() as reader:
-            clouds = sorted({c.topic for c in reader.connections if c.msgtype == POINTCLOUD2})
-            if topic is None and len(clouds) != 1:
-                raise DatasetError(f"{self.name}: {len(clouds)} PointCloud2 topics ({', '.join(clouds) or 'none'}); "
-                                   "choose one with ?topic=")
-            self.topic = topic or clouds[0]
-            if self.topic not in clouds:
-                raise DatasetError(f"{self.name}: no PointCloud2 topic {self.topic!r} (PointCloud2 topics: "
-                                   f"{', '.join(clouds) or 'none'})")
-            self._count = sum(c.msgcount for c in reader.connections if c.topic == self.topic)
+            return {topic: sum(c.msgcount for c in reader.connections if c.topic == topic)
+                    for topic in {c.topic for c in reader.connections if c.msgtype == POINTCLOUD2}}
+
+    @contextmanager
+    def _mcap_reader(self):
+        from mcap.exceptions import McapError
+        from mcap.reader import make_reader
+        from mcap_ros2.decoder import DecoderFactory
+
+        with open(self.path, "rb") as f:
+            try:
+                yield make_reader(f, decoder_factories=[DecoderFactory()])
+            except (McapError, ValueError, EOFError) as exc:
+                raise DatasetError(f"{self.name}: not a readable MCAP file ({exc})") from None
+
+    def _mcap_counts(self) -> dict[str, int]:
+        with self._mcap_reader() as reader:
+            summary = reader.get_summary()
+            if summary is None:
+                raise DatasetError(f"{self.name}: an MCAP file without a summary (was it closed properly?)")
+            counts = summary.statistics.channel_message_counts if summary.statistics else {}
+            return {c.topic: int(counts.get(channel_id, 0)) for channel_id, c in summary.channels.items()
+                    if summary.schemas[c.schema_id].name == POINTCLOUD2}
 
     @contextmanager
     def _reader(self):
@@ -78,14 +107,22 @@ class BagScans:
     def __len__(self) -> int:
         return self._count
 
-    def __iter__(self) -> Iterator[Frame]:
+    def _messages(self):
+        if self._mcap:
+            with self._mcap_reader() as reader:
+                for *_, decoded in reader.iter_decoded_messages(topics=[self.topic]):
+                    yield decoded
+            return
         with self._reader() as reader:
             connections = [c for c in reader.connections if c.topic == self.topic]
-            for index, (connection, _, raw) in enumerate(reader.messages(connections=connections)):
-                msg = reader.deserialize(raw, connection.msgtype)
-                try:
-                    points = cloud_points(msg)
-                except DatasetError as exc:
-                    raise DatasetError(f"{self.name} {self.topic} message {index}: {exc}") from None
-                stamp = msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
-                yield Frame(self.agent_id, index, float(stamp), points, None, (), None, None)
+            for connection, _, raw in reader.messages(connections=connections):
+                yield reader.deserialize(raw, connection.msgtype)
+
+    def __iter__(self) -> Iterator[Frame]:
+        for index, msg in enumerate(self._messages()):
+            try:
+                points = cloud_points(msg)
+            except DatasetError as exc:
+                raise DatasetError(f"{self.name} {self.topic} message {index}: {exc}") from None
+            stamp = msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
+            yield Frame(self.agent_id, index, float(stamp), points, None, (), None, None)

@@ -1,5 +1,6 @@
-"""Issue 17, item 4 (part): ROS bags in (``bag:PATH?topic=``): sensor_msgs/PointCloud2 from a ROS 1 bag and from
-ROS 2 bags in sqlite3 and MCAP storage, all written here with rosbags; bad bags in one line."""
+"""Issue 17, item 4 (part): ROS bags in (``bag:PATH?topic=``): sensor_msgs/PointCloud2 from a ROS 1 bag, ROS 2 bags
+in sqlite3 and MCAP storage (written here with rosbags) and a standalone .mcap (written with mcap-ros2-support); bad
+bags in one line."""
 from __future__ import annotations
 
 import subprocess
@@ -20,11 +21,13 @@ def _scans(n=4):
     return [synthetic_keyframe(rng, 3000) for _ in range(n)], 1.7e9 + 0.1 * np.arange(n) + 0.012345
 
 
-@pytest.mark.parametrize("kind", ["ros1", "sqlite3", "mcap"])
+@pytest.mark.parametrize("kind", ["ros1", "sqlite3", "mcap", "mcap-file"])
 def test_pointclouds_read_back_from_every_kind_of_bag(tmp_path, kind):
+    if kind == "mcap-file":
+        pytest.importorskip("mcap_ros2", reason="mcap-ros2-support is installed by make setup (the [ros] extra)")
     scans, stamps = _scans()
-    path = write_pointcloud_bag(tmp_path / ("drive.bag" if kind == "ros1" else "drive"), scans, stamps,
-                                ros1=kind == "ros1", storage=kind)
+    name = {"ros1": "drive.bag", "mcap-file": "drive.mcap"}.get(kind, "drive")
+    path = write_pointcloud_bag(tmp_path / name, scans, stamps, ros1=kind == "ros1", storage=kind)
     source = open_dataset(f"bag:{path}?topic=/points")
     frames = list(source)
     assert len(source) == len(frames) == len(scans)
@@ -43,11 +46,12 @@ def test_a_cloud_without_intensity_gets_zero(tmp_path):
 
 
 @pytest.mark.parametrize("damage, message", [
-    ("topic", "no PointCloud2 topic '/lidar'"), ("fields", "without field(s) z"), ("file", "not a readable ROS bag")])
+    ("topic", "no PointCloud2 topic '/lidar'"), ("fields", "without field(s) z"), ("file", "not a readable ROS bag"),
+    ("mcap", "not a readable MCAP file")])
 def test_bad_bags_are_one_line(tmp_path, damage, message):
     scans, stamps = _scans(2)
-    if damage == "file":
-        spec = tmp_path / "broken.bag"
+    if damage in ("file", "mcap"):
+        spec = tmp_path / ("broken.bag" if damage == "file" else "broken.mcap")
         spec.write_text("not a bag\n")
         spec = f"bag:{spec}"
     else:
