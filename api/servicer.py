@@ -9,19 +9,17 @@ import grpc
 
 from api import queries, wire
 from ingest.auth import Authenticator
+from ingest.status import abort
 from urbansg.core.errors import UrbansgError
 from urbansg.core.metrics import ServerMetrics
 from urbansg.v1 import query_pb2, query_pb2_grpc
 
 log = logging.getLogger(__name__)
-FIELD_METADATA_KEY = "urbansg-field"
 READ_SCOPE = "read"
 
 
 def _abort(context: grpc.ServicerContext, code: grpc.StatusCode, message: str, field: str = ""):
-    if field:
-        context.set_trailing_metadata(((FIELD_METADATA_KEY, field),))
-    context.abort(code, message)
+    abort(context, code, message, field)
 
 
 class QueryServicer(query_pb2_grpc.QueryServiceServicer):

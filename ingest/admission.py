@@ -17,6 +17,8 @@ from collections import Counter
 from dataclasses import dataclass
 
 import grpc
+
+from ingest.status import abort
 from google.protobuf.message import DecodeError
 
 from ingest.auth import Authenticator, bearer_token
@@ -251,5 +253,4 @@ def _wrap(handler, admission: _Admission):
 
 def _refuse_unparsable(request, context) -> None:
     if isinstance(request, UnparsableMessage):
-        context.set_trailing_metadata((("urbansg-field", "request"),))
-        context.abort(grpc.StatusCode.INVALID_ARGUMENT, request.message)
+        abort(context, grpc.StatusCode.INVALID_ARGUMENT, request.message, "request")

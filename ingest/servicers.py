@@ -18,6 +18,7 @@ from urbansg.core.records import WriteStatus
 from graph_store.store import Store
 from ingest import validate
 from ingest.auth import Authenticator, Principal
+from ingest.status import abort
 from ingest.wire import limits_message, pose_revision_message
 from graph_store.driver_errors import refused_for_its_data, store_refusal
 from ingest.writer import IngestWriter
@@ -35,7 +36,6 @@ WRITE_CODES = {
     WriteStatus.UNKNOWN_AGENT: grpc.StatusCode.FAILED_PRECONDITION,
     WriteStatus.MISSING_KEYFRAME: grpc.StatusCode.FAILED_PRECONDITION,
 }
-FIELD_METADATA_KEY = "urbansg-field"
 
 
 @dataclass(frozen=True)
@@ -184,9 +184,7 @@ class IngestServicer(ingest_pb2_grpc.IngestServiceServicer):
 
 
 def _abort(context: grpc.ServicerContext, answer: Answer):
-    if answer.field:
-        context.set_trailing_metadata(((FIELD_METADATA_KEY, answer.field),))
-    context.abort(answer.code, answer.message)
+    abort(context, answer.code, answer.message, answer.field)
 
 
 class TransformsServicer(transforms_pb2_grpc.TransformsServiceServicer):

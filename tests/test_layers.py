@@ -75,7 +75,7 @@ def test_sql_stays_in_the_store_except_the_known_debts():
 # those below it (imports inside functions count). First match wins, most specific first.
 FLOORS = [
     ("urbansg.core", 0),
-    ("urbansg.v1", 1), ("api.wire", 1), ("ingest.wire", 1), ("ingest.validate", 1), ("graph_store", 1), ("migrations", 1),
+    ("urbansg.v1", 1), ("api.wire", 1), ("ingest.wire", 1), ("ingest.status", 1), ("ingest.validate", 1), ("graph_store", 1), ("migrations", 1),
     ("slam.worker", 3), ("slam.export", 3), ("scenegraph.builder", 3), ("scenegraph.map_export", 3),
     ("ingest.writer", 3), ("ingest.servicers", 3), ("ingest.admission", 3), ("ingest.auth", 3), ("api.servicer", 3),
     ("urbansg.server", 4), ("urbansg.workers", 4), ("urbansg.lifeline", 4), ("urbansg.procs", 4), ("urbansg.pgcluster", 4),
