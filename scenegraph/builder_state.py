@@ -124,7 +124,8 @@ def restore(store, config: SceneGraphConfig) -> BuilderState:
         dynamic = inputs.observations_after(conn, 0, until_obs_id=progress.last_obs_id, kind="dynamic")
         members = inputs.current_members(conn, "static")
         track_members = inputs.current_members(conn, "dynamic")
-        nodes = scene_reads.nodes_as_of(conn)
+        # nodes imported as a prior map (urbansg import dsg) are not the builder's: it never restores or changes them
+        nodes = [n for n in scene_reads.nodes_as_of(conn) if not n.attributes.get("imported")]
         edges = inputs.current_edges(conn, ("on",))
         map_edges = inputs.current_edges(conn, ("odometry", "loop"))
         loops = inputs.loop_edges_between(conn, 0, progress.pose_revision)

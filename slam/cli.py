@@ -7,6 +7,22 @@ from typing import Optional
 import typer
 
 
+def import_prior_map(store, prior, agent: str, source: str) -> tuple[int, int]:
+    """One graph revision (cause 'import') with the prior map's nodes and edges; (revision, nodes created)."""
+    from urbansg.core.scene import Layer
+
+    store.register_agent(agent, f"prior map imported from {source}")
+    ids = {}
+    with store.graph_revision("import", f"{agent}:{source}") as g:
+        for node in prior.nodes:
+            ids[node.dsg_id] = g.create_node(Layer(node.layer), node.kind, position=node.position, label=node.label,
+                                             box=node.box, attributes={**node.attributes, "prior_agent": agent},
+                                             details={"source": source, "dsg_id": node.dsg_id})
+        for source_id, target_id, kind in prior.edges:
+            g.add_edge(ids[source_id], ids[target_id], kind)
+    return store.current_graph_revision(), len(ids)
+
+
 def _graph_as_of(db: str | None, as_of: int | None):
     """(revision, node versions, edge versions) of the store's graph as of ``as_of`` (default: current)."""
     from graph_store import open_store
@@ -24,6 +40,32 @@ def _graph_as_of(db: str | None, as_of: int | None):
 def register(app: typer.Typer) -> None:
     export_app = typer.Typer(no_args_is_help=True, help="export results from the store")
     app.add_typer(export_app, name="export")
+    import_app = typer.Typer(no_args_is_help=True, help="import into the store")
+    app.add_typer(import_app, name="import")
+
+    @import_app.command("dsg")
+    def import_dsg_cmd(file: str = typer.Argument(..., help="a Spark-DSG file (.json, as DynamicSceneGraph.save writes)"),
+                       agent: str = typer.Option(..., help="the agent whose prior map it is (registered if new)"),
+                       db: Optional[str] = typer.Option(None, help="store URL (default: URBANSG_DB)")) -> None:
+        """Load a Spark-DSG scene graph as a prior map: its objects and places become nodes of one revision (cause
+        'import'); the builder leaves them alone."""
+        from graph_store import open_store
+        from scenegraph.dsg_import import read_dsg
+        from urbansg.core.config import load_settings
+        from urbansg.core.errors import ValidationError
+
+        if not Path(file).is_file():
+            raise ValidationError("FILE", f"no such file: {file}")
+        try:
+            prior = read_dsg(file)
+        except (RuntimeError, ValueError, KeyError) as exc:  # spark_dsg's loader on a file that is not a DSG
+            raise ValidationError("FILE", f"{file} is not a Spark-DSG file ({str(exc).splitlines()[0]})") from None
+        settings = load_settings(db=db)
+        with open_store(settings.db) as store:
+            revision, created = import_prior_map(store, prior, agent, Path(file).name)
+        skipped = f"; left out {prior.skipped}" if prior.skipped else ""
+        typer.echo(f"{file}: revision {revision}, {created} nodes and {len(prior.edges)} edges imported for {agent}"
+                   + skipped)
 
     @app.command("slam")
     def slam_cmd(db: Optional[str] = typer.Option(None, help="store URL (default: URBANSG_DB)"),

@@ -114,3 +114,47 @@ def test_an_unknown_revision_is_one_line(store_url, tmp_path):
     done = subprocess.run([sys.executable, "-m", "urbansg.cli", "export", "dsg", "--db", store_url, "--out",
                            str(tmp_path / "g.json"), "--as-of", "99"], capture_output=True, text=True, timeout=60)
     assert done.returncode == 2 and "--as-of" in done.stderr and len(done.stderr.strip().splitlines()) == 1
+
+
+def test_an_exported_dsg_imports_into_another_store_as_a_prior_map(store_url, tmp_path):
+    """export dsg (from either backend), then import dsg into a fresh store: the objects and places come back
+    (labels, positions, boxes, edges among them) in one revision caused by 'import'; keyframes are left out; the
+    builder leaves them alone."""
+    from graph_store.migrate import upgrade_to_head
+    from scenegraph.builder import SceneGraphBuilder
+
+    _city(store_url)
+    out = tmp_path / "graph.json"
+    _export(store_url, "dsg", out)
+    target_url = f"duckdb:///{tmp_path / 'prior.duckdb'}"
+    upgrade_to_head(target_url)
+    done = subprocess.run([sys.executable, "-m", "urbansg.cli", "import", "dsg", str(out), "--agent", "prior1",
+                           "--db", target_url], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    with open_store(store_url) as source:
+        wanted = {(n.layer, n.kind, n.label, n.position) for n in source.nodes_as_of(None) if n.layer != "map"}
+        boxes = sorted(n.box.size for n in source.nodes_as_of(None) if n.box is not None)
+        wanted_edges = sorted(e.kind for e in source.edges_as_of(None)
+                              if e.kind in ("on", "road_from", "road_to"))
+    with open_store(target_url) as store:
+        nodes = store.nodes_as_of(None)
+        got = {(n.layer, n.kind, n.label, tuple(round(v, 9) for v in n.position)) for n in nodes}
+        assert got == {(a, b, c, tuple(round(v, 9) for v in p)) for a, b, c, p in wanted}
+        assert sorted(tuple(round(v, 5) for v in n.box.size) for n in nodes if n.box is not None) == \
+            sorted(tuple(round(v, 5) for v in b) for b in boxes)
+        assert all(n.attributes["imported"] and n.attributes["prior_agent"] == "prior1" for n in nodes)
+        assert sorted(e.kind for e in store.edges_as_of(None)) == wanted_edges
+        (revision,) = store.graph_revisions()
+        assert revision.cause_kind == "import" and revision.cause_ref == "prior1:graph.json"
+        assert "prior1" in {a.agent_id for a in store.list_agents()}
+        SceneGraphBuilder(store).step()  # nothing of the builder's to do, and the prior map stays as it is
+        assert {(n.node_id, n.version) for n in store.nodes_as_of(None)} == {(n.node_id, n.version) for n in nodes}
+
+
+def test_importing_a_file_that_is_not_a_dsg_is_one_line(store_url, tmp_path):
+    bad = tmp_path / "notes.json"
+    bad.write_text('{"hello": 1}')
+    done = subprocess.run([sys.executable, "-m", "urbansg.cli", "import", "dsg", str(bad), "--agent", "p",
+                           "--db", store_url], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2 and "Traceback" not in done.stderr
+    assert "not a Spark-DSG file" in done.stderr and len(done.stderr.strip().splitlines()) == 1
