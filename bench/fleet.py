@@ -310,7 +310,8 @@ def run_one(recording: dict, recording_path: Path, config: str, n_agents: int, p
         "pose_s": _percentiles(waits, 50, 99),
         "pose_s_by_quarter": [dict(zip(("keyframes", "p50", "p99"), (int(q[-1]) + 1, *_percentiles(
             [waits[i] for i in q], 50, 99)))) for q in quarters if len(q)],
-        "graph_lag_s": _percentiles([None if b is None else b - t for _, t, b in lags], 50, 99),
+        "graph_lag_s": _percentiles([None if b is None else b - t for _, t, b in lags], 50, 99),  # of those built on
+        "unbuilt_pose_revisions": sum(1 for *_, b in lags if b is None),  # when settling timed out
         "cpu_ms_per_keyframe": 1000 * sum(v for k, v in cpu.items() if k != "database") / max(1, n_keyframes),
         "cpu_ms_per_keyframe_by_role": {k: round(1000 * v / max(1, n_keyframes), 1) for k, v in sorted(cpu.items())},
         "settle_s": settle_s,
