@@ -68,42 +68,46 @@ def validate(query: NodeQuery) -> None:
         raise ValidationError("layer", f"unknown layer {query.layer!r}: one of {', '.join(Layer)}")
 
 
-def resolve_revision(store, revision: int | None, at_time: float | None) -> int | None:
-    """None means 'current' (the fast path on the current-version indexes)."""
+def resolve_revision(store, revision: int | None, at_time: float | None, newest: int | None = None) -> int | None:
+    """None means 'current' (the fast path on the current-version indexes); ``newest``: the store's newest
+    revision when the caller has just read it."""
     if at_time is not None:
         return store.revision_at_time(at_time)
     if revision is not None:
-        current = store.current_graph_revision()
+        current = store.current_graph_revision() if newest is None else newest
         return None if revision >= current else revision
     return None
 
 
-def require_revision(store, wanted: int | None, field: str, wait_s: float = 0.0) -> None:
+def require_revision(store, wanted: int | None, field: str, wait_s: float = 0.0) -> int | None:
     """A hot standby answers a graph revision only once it has replayed it: it waits up to ``wait_s`` for replay
     to reach ``wanted``, then raises ReplicaLagError (UNAVAILABLE, with what it has and its lag) rather than
-    answer an older graph. A primary never waits: its newest revision is the newest there is (answers name it)."""
-    if not wanted or store.current_graph_revision() >= wanted:
-        return
-    if not store.replay_state().standby:
-        return
+    answer an older graph. A primary never waits: its newest revision is the newest there is (answers name it).
+    Returns the newest revision it read (None when nothing was asked for), so callers need not read it again."""
+    if not wanted:
+        return None
+    newest = store.current_graph_revision()
+    if newest >= wanted or not store.replay_state().standby:
+        return newest
     deadline = time.monotonic() + wait_s
     while time.monotonic() < deadline:
         time.sleep(min(0.05, max(0.0, deadline - time.monotonic())))
-        if store.current_graph_revision() >= wanted:
-            return
+        if (newest := store.current_graph_revision()) >= wanted:
+            return newest
     state = store.replay_state()
     if state.revision < wanted:
         raise ReplicaLagError(f"{field}: graph revision {wanted} is not replayed here yet ({state.describe()}); "
                               "retry in a moment, or ask the primary", field=field)
+    return state.revision
 
 
 def find_nodes(store, query: NodeQuery, embedder=None, *, standby_wait_s: float = 0.0) -> FindResult:
     """``embedder``: a TextEmbedder (default: the shared all-MiniLM-L6-v2), used only with ``text``;
     ``standby_wait_s``: see require_revision."""
     validate(query)
-    require_revision(store, query.revision, "as_of_revision", standby_wait_s)
+    newest = require_revision(store, query.revision, "as_of_revision", standby_wait_s)
     require_revision(store, query.min_revision, "min_revision", standby_wait_s)
-    revision = resolve_revision(store, query.revision, query.at_time)
+    revision = resolve_revision(store, query.revision, query.at_time, newest)
     with store.read() as conn:
         segment = None
         if query.near_node is not None:
@@ -167,8 +171,9 @@ def events_answer(store, since_revision: int = 0, until_revision: int | None = N
     """(revision, events): every event of the revisions in (since_revision, revision], where revision is
     ``until_revision`` (a standby waits for it: require_revision) or the newest one here, read first."""
     events_between(store, since_revision, until_revision)  # the checks
-    require_revision(store, until_revision, "until_revision", standby_wait_s)
-    newest = store.current_graph_revision()
+    newest = require_revision(store, until_revision, "until_revision", standby_wait_s)
+    if newest is None:
+        newest = store.current_graph_revision()
     revision = newest if until_revision is None else min(until_revision, newest)
     return revision, store.events(since_revision, max(revision, since_revision))
 

@@ -46,7 +46,3 @@ def replay_state(conn: sa.Connection) -> ReplayState:
     standby, age, paused, behind = conn.exec_driver_sql(_STANDBY_SQL).one()
     return ReplayState(bool(standby), revision, None if age is None or not standby else max(0.0, float(age)),
                        bool(paused), None if behind is None else int(behind))
-
-
-def is_standby(conn: sa.Connection) -> bool:
-    return conn.dialect.name == "postgresql" and bool(conn.exec_driver_sql("SELECT pg_is_in_recovery()").scalar())

@@ -139,9 +139,12 @@ def scene_graph_lags(store) -> list[tuple[int, float, float | None]]:
 def pipeline_backlog(store) -> tuple[int, int]:
     """(keyframes stored that no pose revision has consumed yet, pose revisions no graph revision is built on yet):
     what the SLAM worker and the builder still have to do (the operators' metrics)."""
-    latest = store.latest_pose_revision()
-    consumed = int(latest.diagnostics.get("consumed_arrival", 0)) if latest is not None else 0
-    with store.read() as conn:
+    import json
+
+    with store.read() as conn:  # the newest revision's diagnostics only, not its poses: this runs on every scrape
+        latest = conn.exec_driver_sql("SELECT diagnostics FROM pose_revisions ORDER BY revision DESC LIMIT 1").scalar()
+        diagnostics = latest if isinstance(latest, dict) else json.loads(latest or "{}")
+        consumed = int(diagnostics.get("consumed_arrival", 0))
         unplaced = conn.execute(sa.text("SELECT count(*) FROM keyframes WHERE arrival > :c"), {"c": consumed}).scalar()
         unbuilt = conn.exec_driver_sql(
             "SELECT count(*) FROM pose_revisions WHERE revision > "

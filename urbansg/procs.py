@@ -29,15 +29,9 @@ def _stat_fields(pid: int) -> list[str] | None:
     return text[text.rindex(")") + 2:].split()  # after the command name, which may hold spaces
 
 
-def tree_cpu_s(pid: int) -> float:
-    """CPU seconds (user + system) of a process and its live descendants, plus what their reaped children used
-    (Linux /proc); 0 once it is gone."""
-    return cpu_by_command([pid], lambda _: "all").get("all", 0.0)
-
-
 def cpu_by_command(pids, classify) -> dict[str, float]:
     """CPU seconds of the process trees of ``pids``, summed per ``classify(cmdline)`` (a name, or None to leave a
-    process out; its children are still walked); ``tree_cpu_s`` is the total of one tree."""
+    process out; its children are still walked)."""
     import os
 
     tick = os.sysconf("SC_CLK_TCK")

@@ -1,7 +1,7 @@
 """Two ingest servers writing at once must not let a keyframe's arrival number (or an observation's obs_id) become
 visible after a larger one: the workers go on after the last number they saw, so such a keyframe would never be
-placed. Found by bench/fleet.py (10 agents through 2 replicas: 1 of 535 keyframes never placed); here the race is
-made deterministic: one writer holds its transaction open after drawing its numbers while another writes."""
+placed (the fleet benchmark found it: docs/DEPLOY.md). Here the race is made deterministic: one writer holds its
+transaction open after drawing its numbers while another writes."""
 from __future__ import annotations
 
 import threading
