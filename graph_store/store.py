@@ -352,6 +352,15 @@ def insert_pose_revision(conn: sa.Connection, cause: str, agents: Sequence[Agent
     return revision
 
 
+def keyframe_columns(kfs: Sequence[KeyframeRecord], received_at: float) -> dict[str, list]:
+    """The ``keyframes`` table's columns for ``bulk_insert`` (also the ingest benchmark's floor: the same rows
+    written with no checks)."""
+    return {"agent_id": [k.agent_id for k in kfs], "seq": [k.seq for k in kfs], "stamp": [k.stamp for k in kfs],
+            "received_at": [received_at] * len(kfs), **pose_columns("odom", [k.T_odom_keyframe for k in kfs]),
+            "n_points": [k.n_points for k in kfs], "scan_xyzi": [k.scan_xyzi for k in kfs],
+            "scan_labels": [k.scan_labels for k in kfs], "content_hash": [k.content_hash for k in kfs]}
+
+
 class _IngestPlan:
     """Decides the outcome of every item of one ingest transaction, then bulk-writes the accepted."""
 
@@ -428,13 +437,7 @@ class _IngestPlan:
         return WriteOutcome(WriteStatus.CONFLICT, f"{what} is already stored with different content")
 
     def _write_keyframes(self) -> None:
-        kfs = self.new_keyframes
-        now = time.time()
-        bulk_insert(self.conn, "keyframes", {
-            "agent_id": [k.agent_id for k in kfs], "seq": [k.seq for k in kfs], "stamp": [k.stamp for k in kfs],
-            "received_at": [now] * len(kfs), **pose_columns("odom", [k.T_odom_keyframe for k in kfs]),
-            "n_points": [k.n_points for k in kfs], "scan_xyzi": [k.scan_xyzi for k in kfs],
-            "scan_labels": [k.scan_labels for k in kfs], "content_hash": [k.content_hash for k in kfs]})
+        bulk_insert(self.conn, "keyframes", keyframe_columns(self.new_keyframes, time.time()))
 
     def _write_batches(self) -> None:
         batches = self.new_batches
