@@ -1,4 +1,5 @@
-"""``urbansg scenegraph``: the scene-graph builder process; heavy imports stay inside the command."""
+"""``urbansg scenegraph``: the scene-graph builder process, and ``urbansg export geojson|geoparquet``; heavy imports
+stay inside the commands."""
 from __future__ import annotations
 
 from typing import Optional
@@ -6,7 +7,55 @@ from typing import Optional
 import typer
 
 
+def _group(app: typer.Typer, name: str) -> typer.Typer:
+    """The command group ``name`` another package registered (``export``: slam.cli), or a new one."""
+    for group in app.registered_groups:
+        if group.name == name:
+            return group.typer_instance
+    group = typer.Typer(no_args_is_help=True, help="export results from the store")
+    app.add_typer(group, name=name)
+    return group
+
+
+def _export_gis(fmt: str, db: str | None, layer: str, out: str, as_of: int | None) -> None:
+    from graph_store import open_store
+    from scenegraph.geo_export import LAYERS, write_layer
+    from urbansg.core.config import load_settings
+    from urbansg.core.errors import ValidationError
+
+    if layer not in LAYERS:
+        raise ValidationError("--layer", f"one of {', '.join(LAYERS)}, got {layer!r}")
+    settings = load_settings(db=db)
+    with open_store(settings.db, read_only=True) as store:
+        current = store.current_graph_revision()
+        if as_of is not None and not 0 < as_of <= current:
+            raise ValidationError("--as-of", f"no graph revision {as_of} (the store has 1..{current})")
+        result = write_layer(store, layer, as_of or current, out, fmt)
+    typer.echo(f"{result.path}: {result.layer} as of revision {result.revision}, {result.features} features "
+               f"(EPSG:4326 lon/lat)")
+
+
 def register(app: typer.Typer) -> None:
+    export_app = _group(app, "export")
+    layer_help = "objects | roads | intersections | tracks"
+
+    @export_app.command("geojson")
+    def export_geojson_cmd(db: Optional[str] = typer.Option(None, help="store URL (default: URBANSG_DB)"),
+                           layer: str = typer.Option(..., help=layer_help),
+                           out: str = typer.Option(..., help="output file (.geojson)"),
+                           as_of: Optional[int] = typer.Option(None, help="graph revision (default: current)")) -> None:
+        """Write one layer as GeoJSON (RFC 7946, WGS84 lon/lat); needs the store's geodetic origin."""
+        _export_gis("geojson", db, layer, out, as_of)
+
+    @export_app.command("geoparquet")
+    def export_geoparquet_cmd(db: Optional[str] = typer.Option(None, help="store URL (default: URBANSG_DB)"),
+                              layer: str = typer.Option(..., help=layer_help),
+                              out: str = typer.Option(..., help="output file (.parquet)"),
+                              as_of: Optional[int] = typer.Option(None, help="graph revision (default: current)")
+                              ) -> None:
+        """Write one layer as GeoParquet (EPSG:4326); needs the store's geodetic origin."""
+        _export_gis("geoparquet", db, layer, out, as_of)
+
     @app.command("scenegraph")
     def scenegraph_cmd(db: Optional[str] = typer.Option(None, help="store URL (default: URBANSG_DB)"),
                        once: bool = typer.Option(False, "--once", help="bring the graph up to date once and exit"),

@@ -71,15 +71,39 @@ def config_cmd(defaults: bool = typer.Option(False, "--defaults", help="the defa
     typer.echo(dump_settings(default_settings() if defaults else load_settings()))
 
 
+ORIGIN_HELP = ("LAT,LON[,YAW_DEG[,ALT_M]]: where the store's world frame (the SLAM map frame) is on the Earth: "
+               "WGS84 degrees of its origin, its x axis counter-clockwise from east (default 0: x east), the "
+               "ellipsoidal height of z = 0; recorded once (docs/EXPORTS.md)")
+
+
+def _record_origin(url: str, text: str, source: str) -> str:
+    """Record ``--origin`` in the store at ``url`` (the same one again is a no-op; another is refused)."""
+    from graph_store import open_store
+    from graph_store.geodetic import record_origin
+    from urbansg.core.geodetic import parse_origin
+
+    origin = parse_origin(text)
+    with open_store(url) as store:
+        written = record_origin(store, origin, source)
+    return f"geodetic origin {origin} " + ("recorded" if written else "already recorded")
+
+
 @db_app.command("upgrade")
-def db_upgrade(db: Optional[str] = typer.Option(None, help="store URL (default: URBANSG_DB)")) -> None:
-    """Create or upgrade the schema to the migration head."""
+def db_upgrade(db: Optional[str] = typer.Option(None, help="store URL (default: URBANSG_DB)"),
+               origin: Optional[str] = typer.Option(None, help=ORIGIN_HELP)) -> None:
+    """Create or upgrade the schema to the migration head (and record the world's geodetic origin)."""
     from graph_store.migrate import upgrade_to_head
     from urbansg.core.config import load_settings
 
     url = load_settings(db=db).db
+    if origin is not None:
+        from urbansg.core.geodetic import parse_origin
+
+        parse_origin(origin)  # bad text is refused before the schema changes
     rev = upgrade_to_head(url)
     typer.echo(f"{url}: at revision {rev}")
+    if origin is not None:
+        typer.echo(_record_origin(url, origin, "db upgrade"))
 
 
 @db_app.command("current")
@@ -131,6 +155,7 @@ def serve_cmd(
     metrics: Optional[str] = typer.Option(None, help="HOST:PORT of a Prometheus /metrics endpoint (serve.metrics)"),
     log_level: Optional[str] = typer.Option(None, help="debug | info | warning | error (log.level)"),
     log_format: Optional[str] = typer.Option(None, help="text | json: one JSON object per line (log.format)"),
+    origin: Optional[str] = typer.Option(None, help=ORIGIN_HELP),
 ) -> None:
     """Run the gRPC ingest server until SIGTERM/SIGINT (in-flight calls are drained)."""
     from urbansg.server import run_server
@@ -144,6 +169,15 @@ def serve_cmd(
     if not chosen:
         from urbansg.core.errors import ConfigError
         raise ConfigError("no role left to run (--roles and --no-slam/--no-scenegraph removed them all)")
+    if origin is not None:  # before serving: the store's views give lon/lat from the first request on
+        from urbansg.core.geodetic import parse_origin
+
+        parse_origin(origin)
+        if upgrade:
+            from graph_store.migrate import upgrade_to_head
+
+            upgrade_to_head(settings.db)
+        typer.echo(_record_origin(settings.db, origin, "serve"), err=True)
     run_server(settings.model_copy(update={"serve": settings.serve.model_copy(update={"roles": tuple(chosen)})}),
                upgrade=upgrade)
 

@@ -125,3 +125,16 @@ class ConfigError(UrbansgError):
 
 class DatabaseUnreachableError(StoreError):
     """The database cannot be reached (server down, wrong URL, a DuckDB file that does not exist)."""
+
+
+class NoGeodeticOriginError(UrbansgError):
+    """The store's world frame is not tied to the Earth (no geodetic origin recorded): no lon/lat to give."""
+
+    grpc_code = "FAILED_PRECONDITION"
+
+
+class OriginConflictError(UrbansgError):
+    """A geodetic origin other than the one the store has recorded: it would move everything already stored."""
+
+    grpc_code = "FAILED_PRECONDITION"
+    field = "origin"
