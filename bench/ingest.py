@@ -3,6 +3,13 @@
 Prints acknowledged-durable keyframes/s and MB/s, and send-to-ack latency p50/p99, for the
 streaming path and the unary fallback, on DuckDB and PostgreSQL, with the ratios between them.
 
+Floors measured in the same run (``--floors``, default on), each with the same payload (the same keyframes, 3
+writers): the store's raw bulk insert of the keyframe rows (``bulk_insert``: Arrow into DuckDB, binary COPY into
+PostgreSQL, one transaction per ``--floor-batch`` rows, no checks; median of ``--floor-repeats``), the store's own ingest path
+(``Store.write_ingest``: idempotency checks, commit order) in one process, and gRPC's own loopback throughput for
+messages of the keyframe's size (a bytes echo server in another process, no protobuf, no store). The streaming
+path's rate as a fraction of each floor is the figure to watch.
+
     .venv/bin/python -m bench.ingest [--keyframes 300] [--points 20000] [--backends duckdb,postgresql]
 """
 from __future__ import annotations
@@ -99,6 +106,108 @@ def run_case(db_url: str, mode: str, n: int, n_points: int, rate: float = 0.0) -
             "latency_p50_ms": float(np.percentile(latencies, 50)), "latency_p99_ms": float(np.percentile(latencies, 99))}
 
 
+def _floor_records(agent: str, n: int, n_points: int) -> list:
+    """The benchmark agents' keyframes as the validator builds them (same scans, same hashing)."""
+    import hashlib
+    import struct
+
+    from urbansg.core.records import KeyframeRecord
+
+    rng = np.random.default_rng(abs(hash(agent)) % 2**32)
+    scans = [rng.normal(0, 20, (n_points, 4)).astype("<f4").tobytes() for _ in range(8)]
+    T, now, out = np.eye(4), time.time(), []
+    for seq in range(n):
+        scan = scans[seq % len(scans)]
+        digest = hashlib.sha256(agent.encode() + struct.pack("<Qd", seq, now + seq * 0.1) + T.tobytes() + scan)
+        out.append(KeyframeRecord(agent, seq, now + seq * 0.1, T, n_points, scan, None, digest.hexdigest()))
+    return out
+
+
+def store_floor(db_url: str, path: str, n: int, n_points: int, batch: int) -> dict:
+    """keyframes/s of one store path into a fresh database, one process; the writers' rows interleaved in
+    batches like the ingest writer's group commits. ``path``: raw_bulk_insert | store_write_ingest."""
+    from graph_store import open_store
+    from graph_store.bulk import bulk_insert
+    from graph_store.store import keyframe_columns
+
+    upgrade_to_head(db_url)
+    records = [r for k in range(n) for r in (_floor_records(a, n, n_points)[k] for a in AGENTS)]
+    with open_store(db_url) as store:
+        for a in AGENTS:
+            store.register_agent(a, "bench floor")
+        t0 = time.perf_counter()
+        for i in range(0, len(records), batch):
+            chunk = records[i:i + batch]
+            if path == "raw_bulk_insert":
+                with store.write() as conn:
+                    bulk_insert(conn, "keyframes", keyframe_columns(chunk, time.time()))
+            else:
+                store.write_ingest(chunk)
+        wall = time.perf_counter() - t0
+    return {"keyframes_per_s": len(records) / wall, "mb_per_s": len(records) * n_points * 16 / 1e6 / wall}
+
+
+def _echo_server(port: int, ready) -> None:
+    from concurrent import futures
+
+    import grpc
+
+    def stream(requests, context):
+        for _ in requests:
+            yield b"ok"
+
+    server = grpc.server(futures.ThreadPoolExecutor(max_workers=8),
+                         options=[("grpc.max_receive_message_length", 64 << 20)])
+    server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(
+        "floor.Echo", {"Stream": grpc.stream_stream_rpc_method_handler(stream)}),))
+    server.add_insecure_port(f"127.0.0.1:{port}")
+    server.start()
+    ready.set()
+    server.wait_for_termination()
+
+
+def _echo_client(port: int, n: int, size: int, start_at: float, results) -> None:
+    import grpc
+
+    payload = np.random.default_rng(0).bytes(size)
+    channel = grpc.insecure_channel(f"127.0.0.1:{port}", options=[("grpc.max_send_message_length", 64 << 20)])
+    call = channel.stream_stream("/floor.Echo/Stream")
+    while time.time() < start_at:
+        time.sleep(0.001)
+    t0 = time.monotonic()
+    acked = sum(1 for _ in call(payload for _ in range(n)))
+    results.put((acked, time.monotonic() - t0))
+
+
+def grpc_floor(n: int, n_points: int) -> dict:
+    """Loopback gRPC streaming of ``n`` messages of a keyframe's size from each of 3 client processes."""
+    ctx = mp.get_context("spawn")
+    port, ready, results = free_port(), ctx.Event(), ctx.Queue()
+    server = ctx.Process(target=_echo_server, args=(port, ready), daemon=True)
+    server.start()
+    try:
+        ready.wait(30)
+        start_at = time.time() + 2.0
+        clients = [ctx.Process(target=_echo_client, args=(port, n, n_points * 16 + 120, start_at, results))
+                   for _ in AGENTS]
+        for c in clients:
+            c.start()
+        rows = [results.get(timeout=600) for _ in clients]
+        for c in clients:
+            c.join(30)
+    finally:
+        server.kill()
+    acked, wall = sum(r[0] for r in rows), max(r[1] for r in rows)
+    return {"messages_per_s": acked / wall, "mb_per_s": acked * n_points * 16 / 1e6 / wall}
+
+
+def _fresh_database(backend: str, name: str) -> tuple[str, callable]:
+    if backend == "duckdb":
+        tmp = tempfile.mkdtemp(prefix="urbansg-bench-")
+        return f"duckdb:///{tmp}/{name}.duckdb", (lambda: None)
+    return postgres_url()
+
+
 def postgres_url() -> tuple[str, callable]:
     import psycopg
 
@@ -121,6 +230,11 @@ def main(argv=None) -> list[dict]:
     parser.add_argument("--modes", default="stream,unary")
     parser.add_argument("--paced", type=float, default=15.0,
                         help="also stream at this total rate (the field load) to measure latency unloaded; 0: skip")
+    parser.add_argument("--floors", action=argparse.BooleanOptionalAction, default=True,
+                        help="also measure the floors: raw bulk insert, Store.write_ingest, gRPC loopback")
+    parser.add_argument("--floor-batch", type=int, default=64,
+                        help="rows per transaction of the store floors (the ingest writer's write_batch_max)")
+    parser.add_argument("--floor-repeats", type=int, default=3, help="runs of each store floor (median kept)")
     parser.add_argument("--json", help="also write the results here")
     args = parser.parse_args(argv)
     results = []
@@ -129,11 +243,7 @@ def main(argv=None) -> list[dict]:
         cases.append(("stream", args.paced / len(AGENTS), max(30, int(args.paced * 4 / len(AGENTS)))))
     for backend in args.backends.split(","):
         for mode, rate, n in cases:
-            if backend == "duckdb":
-                tmp = tempfile.mkdtemp(prefix="urbansg-bench-")
-                url, cleanup = f"duckdb:///{tmp}/bench.duckdb", (lambda: None)
-            else:
-                url, cleanup = postgres_url()
+            url, cleanup = _fresh_database(backend, "bench")
             try:
                 result = run_case(url, mode, n, args.points, rate)
             finally:
@@ -146,6 +256,8 @@ def main(argv=None) -> list[dict]:
     for backend in args.backends.split(","):
         if (backend, "stream") in by and (backend, "unary") in by:
             print(f"{backend}: streaming / unary = {by[(backend, 'stream')] / by[(backend, 'unary')]:.2f}x")
+    if args.floors:
+        results.extend(_floors(args, by))
     if ("duckdb", "stream") in by and ("postgresql", "stream") in by:
         print(f"streaming: DuckDB / PostgreSQL = {by[('duckdb', 'stream')] / by[('postgresql', 'stream')]:.2f}x")
     print(f"target: >= 200 keyframes/s into DuckDB (field load 15/s); "
@@ -154,6 +266,34 @@ def main(argv=None) -> list[dict]:
         with open(args.json, "w") as f:
             json.dump(results, f, indent=2)
     return results
+
+
+def _floors(args, by: dict) -> list[dict]:
+    out = []
+    loop = grpc_floor(args.keyframes, args.points)
+    out.append({"floor": "grpc_loopback", **loop})
+    print(f"floor: gRPC loopback, {args.points * 16 / 1e3:.0f} kB messages: {loop['messages_per_s']:.0f} messages/s "
+          f"{loop['mb_per_s']:.0f} MB/s", flush=True)
+    for backend in args.backends.split(","):
+        runs: dict[str, list] = {"raw_bulk_insert": [], "store_write_ingest": []}
+        for _ in range(args.floor_repeats):  # interleaved: a load change on the shared machine hits both
+            for path, rows in runs.items():
+                url, cleanup = _fresh_database(backend, "floor")
+                try:
+                    rows.append(store_floor(url, path, args.keyframes, args.points, args.floor_batch))
+                finally:
+                    cleanup()
+        floors = {path: sorted(rows, key=lambda r: r["keyframes_per_s"])[len(rows) // 2] for path, rows in runs.items()}
+        stream = by.get((backend, "stream"), float("nan"))
+        raw, own = floors["raw_bulk_insert"]["keyframes_per_s"], floors["store_write_ingest"]["keyframes_per_s"]
+        out.append({"floor": "store", "backend": backend, **floors,
+                    "stream_fraction_of_raw": stream / raw, "stream_fraction_of_store": stream / own,
+                    "stream_fraction_of_grpc": stream / loop["messages_per_s"]})
+        print(f"floor: {backend:10s} raw bulk insert {raw:7.1f} keyframes/s "
+              f"({floors['raw_bulk_insert']['mb_per_s']:.0f} MB/s), Store.write_ingest {own:7.1f}/s; streaming over "
+              f"gRPC reaches {100 * stream / raw:.0f} % of the raw insert (target >= 50 %), {100 * stream / own:.0f} % "
+              f"of the store's path, {100 * stream / loop['messages_per_s']:.0f} % of gRPC loopback", flush=True)
+    return out
 
 
 if __name__ == "__main__":

@@ -9,7 +9,11 @@ it, as the ingest writer does when idle; the radius query is timed before and af
 Each query runs at random centres; p50/p99 of the library call api.queries.find_nodes / node_history.
 The alternative measured in the same run is the naive plan a user would write on the views:
 ``SELECT ... FROM objects[_history] WHERE ST_Distance(geom, ST_Point(x, y)) <= 50`` (geometry built per row,
-no index, no zone-map pruning).
+no index, no zone-map pruning). The floor measured in the same run is the same radius (and as-of radius) query
+issued directly as one index probe on the driver's own connection, no SQLAlchemy and no query layer (PostgreSQL:
+``&&`` on the GiST-indexed point, then the exact distance; DuckDB: the box on the Hilbert-clustered table, pruned by
+its zone maps, then the exact distance), selecting the same columns; ``*_vs_probe`` is the query layer's p50 over
+the probe's (target <= 2x). k-nearest has no floor here yet.
 
     .venv/bin/python -m bench.query [--versions 1000000] [--queries 200] [--backends duckdb,postgresql]
 """
@@ -22,7 +26,6 @@ import time
 import uuid
 
 import numpy as np
-import pyarrow as pa
 
 from api.queries import NodeQuery, find_nodes, node_history
 from graph_store import open_store
@@ -181,6 +184,31 @@ def naive_radius(store, cx: float, cy: float, revision: int | None = None) -> li
             f"WHERE ST_Distance(geom, ST_Point({cx}, {cy})) <= 50{as_of} ORDER BY d").all()
 
 
+def direct_probe(store, raw, cx: float, cy: float, revision: int | None = None, radius: float = 50.0) -> list:
+    """The radius query as one index probe on the driver connection ``raw`` (see the module docstring)."""
+    from graph_store.current_nodes import COLUMNS
+
+    cx, cy = float(cx), float(cy)
+    x0, y0, x1, y1 = cx - radius, cy - radius, cx + radius, cy + radius
+    if store.dialect == "postgresql":
+        box = f"ST_Point(v.x, v.y) && ST_MakeEnvelope({x0!r}, {y0!r}, {x1!r}, {y1!r})"
+    else:
+        box = f"v.x BETWEEN {x0!r} AND {x1!r} AND v.y BETWEEN {y0!r} AND {y1!r}"
+    exact = f"(v.x - {cx!r}) * (v.x - {cx!r}) + (v.y - {cy!r}) * (v.y - {cy!r}) <= {radius * radius!r}"
+    if revision is None:
+        sql = f"SELECT {', '.join('v.' + c for c in COLUMNS)} FROM graph_current_nodes v WHERE {box} AND {exact}"
+    else:
+        sql = (f"SELECT v.node_id, v.version, v.valid_from, v.valid_to, v.label, v.x, v.y, v.z, v.attributes "
+               f"FROM graph_node_versions v WHERE {box} AND {exact} AND v.valid_from <= {revision} "
+               f"AND (v.valid_to IS NULL OR v.valid_to > {revision})")
+    cursor = raw.cursor()  # on DuckDB duckdb_engine's thin wrapper over the duckdb cursor
+    try:
+        cursor.execute(sql)
+        return cursor.fetchall()
+    finally:
+        cursor.close()
+
+
 def measure(store, n_queries: int, n_nodes: int, alternative: bool = True) -> dict:
     rng = np.random.default_rng(1)
     centres = [tuple(rng.uniform(100, CITY_M - 100, 2)) for _ in range(n_queries)]
@@ -196,6 +224,19 @@ def measure(store, n_queries: int, n_nodes: int, alternative: bool = True) -> di
         "node_history": timed(lambda n: node_history(store, n),
                               [(int(n),) for n in rng.integers(1, n_nodes + 1, n_queries)]),
     }
+    raw = store.engine.raw_connection()
+    try:
+        figures["probe_radius_50m"] = timed(lambda c: direct_probe(store, raw, *c), [(c,) for c in centres])
+        figures["probe_as_of_radius_50m"] = timed(lambda c: direct_probe(store, raw, *c, mid), [(c,) for c in centres])
+        got = sorted(m.node.node_id for m in find_nodes(store, NodeQuery(near=centres[0], radius=50)).matches)
+        assert got == sorted(r[0] for r in direct_probe(store, raw, *centres[0])), "query layer and probe disagree"
+        got = sorted(m.node.node_id for m in find_nodes(store, NodeQuery(near=centres[0], radius=50, revision=mid)).matches)
+        assert got == sorted(r[0] for r in direct_probe(store, raw, *centres[0], mid)), "as-of: layer and probe disagree"
+    finally:
+        raw.close()
+    for key in ("radius_50m", "as_of_radius_50m"):
+        figures[f"{key}_vs_probe"] = figures[key]["p50_ms"] / figures[f"probe_{key}"]["p50_ms"]
+        figures[f"{key}_cpu_vs_probe"] = figures[key]["cpu_p50_ms"] / max(figures[f"probe_{key}"]["cpu_p50_ms"], 1e-6)
     if alternative:
         few = [(c,) for c in centres[: max(10, n_queries // 10)]]
         figures["naive_view_radius_50m"] = timed(lambda c: naive_radius(store, *c), few)
@@ -244,7 +285,8 @@ def report(r: dict) -> str:
              f"rebuild of graph_current_nodes {r['rebuild_current_s']:.1f} s, last pass through the revision writer "
              f"{r['writer_pass_s']:.1f} s, compaction of {r['compacted_rows']:,} rows {r['compact_s']:.1f} s); "
              f"{r['results_per_radius_query']} nodes in a 50 m radius"]
-    for key in ("radius_50m", "radius_50m_text", "as_of_radius_50m", "node_history", "naive_view_radius_50m",
+    for key in ("radius_50m", "radius_50m_text", "as_of_radius_50m", "node_history", "probe_radius_50m",
+                "probe_as_of_radius_50m", "naive_view_radius_50m",
                 "naive_view_as_of_radius_50m", "radius_50m_before_compaction"):
         if key in r:
             lines.append(f"  {key:32s} p50 {r[key]['p50_ms']:8.2f} ms   p99 {r[key]['p99_ms']:8.2f} ms   "
@@ -253,6 +295,10 @@ def report(r: dict) -> str:
     for key in ("radius_50m_speedup_vs_naive", "as_of_radius_50m_speedup_vs_naive"):
         if key in r:
             lines.append(f"  {key:32s} x{r[key]:.1f}")
+    for key in ("radius_50m", "as_of_radius_50m"):
+        if f"{key}_vs_probe" in r:
+            lines.append(f"  {key + ' vs direct probe':32s} wall x{r[key + '_vs_probe']:.2f}, "
+                         f"cpu x{r[key + '_cpu_vs_probe']:.2f} (target <= 2x)")
     return "\n".join(lines)
 
 
