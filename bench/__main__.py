@@ -23,6 +23,7 @@ BENCHMARKS: dict[str, list[str]] = {
     "bench_sim": [],
     "agent": [],
     "odometry": [],
+    "odometry_peers": [],  # the agent's odometry next to kiss-icp, same frames and threads
     "slam": [],
     "scenegraph": [],
     "query": [],
@@ -37,6 +38,7 @@ QUICK: dict[str, list[str]] = {
     "bench_sim": ["--sweeps", "20"],
     "agent": ["--repeats", "1", "--sim-frames", "20"],
     "odometry": ["--quick", "--variants", "default,previous"],
+    "odometry_peers": ["--quick", "--repeats", "1"],
     "slam": ["--sizes", "5000"],
     "scenegraph": ["--observations", "10000", "--moves", "1000,10000"],
     "query": ["--versions", "200000", "--queries", "100"],
