@@ -247,7 +247,7 @@ def _percentiles(values, *qs) -> list[float | None]:
 
 
 def run_one(recording: dict, recording_path: Path, config: str, n_agents: int, pace: bool, laps: int,
-            stagger_s: float) -> dict:
+            stagger_s: float, keep_db: bool = False) -> dict:
     from bench.ingest import postgres_url
     from graph_store import open_store
     from graph_store.migrate import upgrade_to_head
@@ -296,7 +296,10 @@ def run_one(recording: dict, recording_path: Path, config: str, n_agents: int, p
             lags = scene_graph_lags(store)
             slam = slam_diagnostics(store)
     finally:
-        drop()
+        if keep_db:  # the builder's input for bench.builder_replay
+            print(f"kept database {db}", flush=True)
+        else:
+            drop()
     first = min(a["first_send"] for a in agents)
     waits = [None if p is None else p - t for _, t, p in placed]
     quarters = np.array_split(np.arange(len(waits)), 4)
@@ -353,13 +356,15 @@ def main(argv=None) -> list[dict]:
     parser.add_argument("--stagger", type=float, default=0.5, help="seconds between the vehicles' starts")
     parser.add_argument("--recording", type=Path, default=RECORDING)
     parser.add_argument("--json", type=Path, help="also write the rows here")
+    parser.add_argument("--keep-db", action="store_true", help="keep each run's database (bench.builder_replay)")
     args = parser.parse_args(argv)
     recording = pickle.loads(args.recording.read_bytes()) if args.recording.exists() else record(args.recording)
     rows = []
     for n in (int(v) for v in args.agents.split(",")):
         for config in args.configs.split(","):
             print(f"-- {config}: {n} agents x {args.laps} laps at {args.rate} rate", flush=True)
-            rows.append(run_one(recording, args.recording, config, n, args.rate == "real", args.laps, args.stagger))
+            rows.append(run_one(recording, args.recording, config, n, args.rate == "real", args.laps, args.stagger,
+                                args.keep_db))
             print(json.dumps({k: v for k, v in rows[-1].items() if k != "pose_s_by_quarter"}), flush=True)
     print(f"\nmachine: {os.cpu_count()} cores, {time.strftime('%Y-%m-%d')}; recording {args.recording} "
           f"({sum(len(d) for d in recording['drives'])} messages of 3 drives)")

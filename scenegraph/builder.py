@@ -4,10 +4,11 @@
 1. each new pose revision R, one transaction: the keyframes R moves by more than the threshold get their
    new pose, and the keyframes of agents whose map R joined to another their new map (``FusionState.apply_poses``:
    re-transform, re-associate, merge, split; observations of different maps never associate), the tracks with
-   observations in them are rebuilt, their map-layer keyframe nodes move (new keyframes get a node and
-   odometry edges, R's loop closures become 'loop' edges), and for the newest R the roads and intersections are recomputed
-   from the trajectories (stable ids: the previous RoadGraph); static observations that waited for a pose
-   are placed in a second graph revision of the same transaction. Events are caused by 'pose_revision'/R.
+   observations in them are rebuilt (from the dynamic observations the state keeps, not read back from the store),
+   their map-layer keyframe nodes move (new keyframes get a node and odometry edges, R's loop closures become 'loop'
+   edges), and for the newest R the roads and intersections are recomputed from the trajectories (stable ids: the
+   previous RoadGraph); static observations that waited for a pose are placed in a second graph revision of the
+   same transaction. Events are caused by 'pose_revision'/R.
 2. new observations in batches, one transaction and graph revision each, caused by 'observation'.
 Every transaction also writes ``scene_builder_progress``, so a restarted builder (``builder_state.restore``)
 continues with the same node identities. Cost follows what moved: only moved keyframes' observations are
@@ -27,7 +28,7 @@ from graph_store.scene_writer import GraphRevisionWriter
 from graph_store.notify import Waiter, notify
 from graph_store.worker_lock import check_lease, lead
 from urbansg.core.errors import StaleLeaseError
-from scenegraph.builder_state import (BuilderState, keyframe_infos, keyframe_maps, moved, restore,
+from scenegraph.builder_state import (BuilderState, keyframe_infos, keyframe_maps, moved, remember_dynamic, restore,
                                       static_observation, tracks_of)
 from scenegraph.builder_sync import LazyRevision, sync_links, sync_map, sync_roads, sync_tracks, write_fusion_diff
 from urbansg.core.scenegraph_config import SceneGraphConfig
@@ -108,7 +109,7 @@ class SceneGraphBuilder:
             touched = write_fusion_diff(first, diff, state)
             tally.timings["static"] += time.perf_counter() - t0
             keys = set().union(*(state.dyn_keys_of_kf.get(k, set()) for k in new_poses))
-            touched |= self._tracks(conn, first, keys, state.progress.last_obs_id)
+            touched |= self._tracks(first, keys)
             t1 = time.perf_counter()
             self._map(conn, first, new_poses, state.progress.pose_revision, rev)
             tally.timings["map"] += time.perf_counter() - t1
@@ -168,13 +169,11 @@ class SceneGraphBuilder:
             touched = self._place_static(rev, ready)
             keys = set()
             for o in rows:
-                if o.kind == "dynamic" and o.track_instance_id is not None:
-                    key = (o.keyframe[0], o.track_instance_id, o.camera_id)
-                    state.dyn_keys_of_kf.setdefault(o.keyframe, set()).add(key)
-                    if o.keyframe in state.applied:  # the others join their track when the pose comes
-                        keys.add(key)
-                        tally.placed += 1
-            touched |= self._tracks(conn, rev, keys, last)
+                key = remember_dynamic(state, o)
+                if key is not None and o.keyframe in state.applied:  # the others join their track when the pose comes
+                    keys.add(key)
+                    tally.placed += 1
+            touched |= self._tracks(rev, keys)
             sync_links(rev, touched, state, self.config.tracks)
             tally.placed += len(ready)
             self._commit(conn, [rev], BuilderProgress(state.progress.pose_revision, last, 0), tally)
@@ -188,11 +187,11 @@ class SceneGraphBuilder:
         sync_links(rev, touched, self.state, self.config.tracks)
         return touched
 
-    def _tracks(self, conn, rev: LazyRevision, keys: set, until_obs_id: int) -> set[int]:
+    def _tracks(self, rev: LazyRevision, keys: set) -> set[int]:
+        """Rebuild the tracks of ``keys`` from the observations read so far (kept in memory)."""
         if not keys:
             return set()
-        rows = inputs.dynamic_observations_of(conn, keys, until_obs_id)
-        return sync_tracks(rev, keys, tracks_of(rows, self.state.applied), self.state)
+        return sync_tracks(rev, keys, tracks_of(self.state, keys), self.state)
 
     def _commit(self, conn, revisions: list[LazyRevision], progress: BuilderProgress, tally: _Tally) -> None:
         """Flush the revisions that were opened, then the progress marker, in the caller's transaction (refused,

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
 
@@ -40,6 +41,12 @@ class BuilderState:
     applied: dict[tuple, np.ndarray] = field(default_factory=dict)  # (agent, seq) -> applied T_world_keyframe
     pending: dict[tuple, list[StaticObservation]] = field(default_factory=dict)  # keyframe -> waiting observations
     dyn_keys_of_kf: dict[tuple, set] = field(default_factory=dict)
+    # every dynamic observation read so far, by track key in obs_id order: a moved keyframe's tracks are rebuilt
+    # from here instead of read back from the store (the store holds the same rows: restore() reads them all)
+    dynamic_rows: dict[TrackKey, list[ObservationRow]] = field(default_factory=dict)
+    # obs_id -> (the applied pose it was placed with, its world-frame observation): most rows of a rebuilt track
+    # are on keyframes that did not move
+    dynamic_world: dict[int, tuple[np.ndarray, DynamicObservation | None]] = field(default_factory=dict)
     track_nodes: dict[SegmentKey, tuple[int, tuple]] = field(default_factory=dict)  # -> (node id, stored fields)
     tracks: dict[SegmentKey, Track] = field(default_factory=dict)
     roads: RoadGraph | None = None
@@ -87,18 +94,56 @@ def static_observation(o: ObservationRow, params: BuilderParams, points: dict | 
     return StaticObservation(o.obs_id, label.cls, box, o.keyframe, o.score, (points or {}).get(o.obs_id))
 
 
+def remember_dynamic(state: BuilderState, o: ObservationRow) -> TrackKey | None:
+    """Keep a dynamic observation with a tracker id under its track key (rows must come in obs_id order)."""
+    if o.kind != "dynamic" or o.track_instance_id is None:
+        return None
+    key = (o.keyframe[0], o.track_instance_id, o.camera_id)
+    state.dyn_keys_of_kf.setdefault(o.keyframe, set()).add(key)
+    state.dynamic_rows.setdefault(key, []).append(o)
+    return key
+
+
+def dynamic_rows_of(state: BuilderState, keys) -> list[ObservationRow]:
+    """The remembered observations of the track keys (what ``scene_inputs.dynamic_observations_of`` reads)."""
+    return [o for key in sorted(keys) for o in state.dynamic_rows.get(key, ())]
+
+
+@lru_cache(maxsize=None)
+def _dynamic_class(text: str) -> str | None:
+    """The canonical class of a detector label that makes a track (a few labels, read for every placement)."""
+    label = canonical_label(text)
+    return None if label is None or label.layer != DYNAMIC else label.cls
+
+
 def dynamic_observation(o: ObservationRow, T: np.ndarray) -> DynamicObservation | None:
-    label = canonical_label(o.label)
-    if o.kind != "dynamic" or o.track_instance_id is None or label is None or label.layer != DYNAMIC:
+    cls = _dynamic_class(o.label)
+    if o.kind != "dynamic" or o.track_instance_id is None or cls is None:
         return None
     world = T[:3, :3] @ np.asarray(o.position, dtype=float) + T[:3, 3]  # the world at observation time
     return DynamicObservation(o.keyframe[0], o.camera_id, o.track_instance_id, float(o.stamp or 0.0),
-                              tuple(float(v) for v in world), label.cls, o.obs_id)
+                              tuple(world.tolist()), cls, o.obs_id)
 
 
-def tracks_of(rows: list[ObservationRow], applied: dict) -> list[Track]:
-    dyn = [dynamic_observation(o, applied[o.keyframe]) for o in rows if o.keyframe in applied]
-    return list(build_tracks([d for d in dyn if d is not None]).tracks)
+def _world_observations(state: BuilderState, rows: list[ObservationRow]) -> list[DynamicObservation]:
+    """The rows whose keyframe has an applied pose, in the world; placed again only when that pose changed."""
+    out = []
+    for o in rows:
+        T = state.applied.get(o.keyframe)
+        if T is None:
+            continue
+        placed = state.dynamic_world.get(o.obs_id)
+        if placed is None or placed[0] is not T:  # applied poses are replaced, never changed in place
+            placed = (T, dynamic_observation(o, T))
+            state.dynamic_world[o.obs_id] = placed
+        if placed[1] is not None:
+            out.append(placed[1])
+    return out
+
+
+def tracks_of(state: BuilderState, keys) -> list[Track]:
+    """Every segment of the track keys, from their remembered observations at the applied poses."""
+    return list(build_tracks(_world_observations(state, dynamic_rows_of(state, keys))).tracks)
 
 
 def track_fields(t: Track) -> tuple:
@@ -192,9 +237,8 @@ def _restore_static(state: BuilderState, rows: list[ObservationRow], members: di
 
 def _restore_tracks(state: BuilderState, rows: list[ObservationRow], nodes, members: dict[int, frozenset]) -> None:
     for o in rows:
-        if o.track_instance_id is not None:
-            state.dyn_keys_of_kf.setdefault(o.keyframe, set()).add((o.keyframe[0], o.track_instance_id, o.camera_id))
-    for t in tracks_of(rows, state.applied):
+        remember_dynamic(state, o)
+    for t in tracks_of(state, state.dynamic_rows):
         state.tracks[(t.key, t.segment)] = t
     for n in nodes:
         a = n.attributes

@@ -20,7 +20,8 @@ from scenegraph.identity import FusedObject, FusionDiff
 from scenegraph.links import RoadLinker
 from scenegraph.maplayer import keyframe_fields, neighbours
 from scenegraph.roads import RoadGraph
-from scenegraph.tracks import Track, link_track
+from scenegraph.track_links import link_many
+from scenegraph.tracks import Track
 
 
 class LazyRevision:
@@ -118,12 +119,14 @@ def sync_tracks(rev: LazyRevision, keys: set, tracks: list[Track], state: Builde
         label, position, attributes, members = fields
         if sk not in state.track_nodes:
             node_id = rev.w.create_node(Layer.DYNAMIC, label, position=position, label=label, attributes=attributes)
+            o_members = None
         else:
             node_id, (o_label, _, o_attributes, o_members) = state.track_nodes[sk]
             same = (o_label, o_members) == (label, members) and _same_but_motion(o_attributes, attributes)
             rev.w.update_node(node_id, event_kind="retransform" if same else "update", position=position,
                               label=label, attributes=attributes)
-        rev.w.set_members(node_id, members)
+        if members != o_members:  # an unchanged set would only make the writer read the stored one back
+            rev.w.set_members(node_id, members)
         state.track_nodes[sk] = (node_id, fields)
         changed.add(node_id)
     return changed
@@ -233,8 +236,9 @@ def sync_links(rev: LazyRevision, node_ids: set[int], state: BuilderState, param
     order = sorted(statics)
     targets = dict(zip(order, (_target_node(state, link) for link in
                                RoadLinker(state.roads, params).link([objects[statics[n]].position for n in order]))))
-    for nid, t in track_of.items():
-        targets[nid] = _target_node(state, link_track(t, state.roads, params))
+    track_nodes = list(track_of)
+    for nid, link in zip(track_nodes, link_many([track_of[n] for n in track_nodes], state.roads, params)):
+        targets[nid] = _target_node(state, link)
     n = 0
     for nid in sorted(targets):
         old = state.links.get(nid)

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 from collections import Counter, defaultdict
 from dataclasses import dataclass, field
+from functools import lru_cache
 from typing import Hashable, Iterable
 
 import numpy as np
@@ -122,7 +123,7 @@ def build_tracks(observations: Iterable[DynamicObservation], params: TrackParams
                                     "parked": n_parked, "moving": len(tracks) - n_parked})
 
 
-def _point_polyline_distance(points: np.ndarray, line: np.ndarray) -> np.ndarray:
+def point_polyline_distance(points: np.ndarray, line: np.ndarray) -> np.ndarray:
     """Ground-plane distance of each point to a polyline."""
     a, b = line[:-1, :2], line[1:, :2]
     if len(a) == 0:
@@ -133,12 +134,25 @@ def _point_polyline_distance(points: np.ndarray, line: np.ndarray) -> np.ndarray
     return np.linalg.norm(points[:, None, :2] - nearest, axis=2).min(axis=1)
 
 
-def link_track(track: Track, roads: RoadGraph, params: TrackParams = TrackParams()) -> TrackLink | None:
-    n = len(track.positions)
-    pts = track.positions[np.unique(np.linspace(0, n - 1, min(params.link_samples, n)).astype(int))]
-    junctions = [(float(np.linalg.norm(pts[:, :2] - np.array(i.position[:2]), axis=1).mean()), i.intersection_id)
-                 for i in roads.intersections.values()]
-    streets = [(float(_point_polyline_distance(pts, r.polyline).mean()), road_id) for road_id, r in roads.roads.items()]
+@lru_cache(maxsize=4096)
+def _sample_indices(n: int, samples: int) -> np.ndarray:
+    """Up to ``samples`` evenly spread indices of n positions (the same few lengths come up again and again)."""
+    return np.unique(np.linspace(0, n - 1, min(samples, n)).astype(int))
+
+
+def link_samples(track: Track, params: TrackParams) -> np.ndarray:
+    """The positions of a track its link is measured from."""
+    return track.positions[_sample_indices(len(track.positions), params.link_samples)]
+
+
+def junction_distance(pts: np.ndarray, roads: RoadGraph, intersection_id: int) -> tuple[float, int]:
+    """(mean ground-plane distance of ``pts`` to the intersection, its id)."""
+    i = roads.intersections[intersection_id]
+    return float(np.linalg.norm(pts[:, :2] - np.array(i.position[:2]), axis=1).mean()), i.intersection_id
+
+
+def choose_link(track: Track, junctions: list, streets: list, params: TrackParams) -> TrackLink | None:
+    """The link rule over (mean distance, id) of intersections and roads, each list in the graph's order."""
     options = [(d, "intersection", t) for d, t in junctions] + [(d, "road", t) for d, t in streets]
     if not options:
         return None
@@ -147,6 +161,14 @@ def link_track(track: Track, roads: RoadGraph, params: TrackParams = TrackParams
         return TrackLink(track.track_id, "intersection", target, d)
     d, kind, target = min(options, key=lambda o: o[0])
     return TrackLink(track.track_id, kind, target, d) if d <= params.link_max_distance_m else None
+
+
+def link_track(track: Track, roads: RoadGraph, params: TrackParams = TrackParams()) -> TrackLink | None:
+    """One track measured against every road and intersection (``track_links.link_many``: many, the same links)."""
+    pts = link_samples(track, params)
+    junctions = [junction_distance(pts, roads, i) for i in roads.intersections]
+    streets = [(float(point_polyline_distance(pts, r.polyline).mean()), road_id) for road_id, r in roads.roads.items()]
+    return choose_link(track, junctions, streets, params)
 
 
 def link_tracks(tracks: TrackSet, roads: RoadGraph, params: TrackParams = TrackParams()) -> tuple[TrackLink, ...]:
