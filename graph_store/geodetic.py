@@ -13,6 +13,7 @@ import sqlalchemy as sa
 from urbansg.core.errors import NoGeodeticOriginError, OriginConflictError, ValidationError
 from urbansg.core.geodetic import ORIGIN_SYNTAX, GeodeticOrigin
 
+WORLD_SRID = 910001  # PostGIS: the world frame as a spatial_ref_sys entry (PostgreSQL's user range); migration 0010
 HOW_TO_GIVE_ONE = (f"record where its world frame is with `urbansg db upgrade --db URL --origin {ORIGIN_SYNTAX}` "
                    "(docs/EXPORTS.md, Geodetic coordinates)")
 
@@ -47,6 +48,10 @@ def record_origin(store, origin: GeodeticOrigin, source: str) -> bool:
                              "recorded_at) VALUES (1, :lat, :lon, :yaw, :alt, :proj, :source, :at)"),
                      {"lat": origin.lat, "lon": origin.lon, "yaw": origin.yaw_deg, "alt": origin.altitude_m,
                       "proj": origin.proj, "source": source, "at": time.time()})
+        if store.dialect == "postgresql":  # what the views transform from (a stale entry has no origin row left)
+            conn.execute(sa.text(f"DELETE FROM spatial_ref_sys WHERE srid = {WORLD_SRID}"))
+            conn.execute(sa.text(f"INSERT INTO spatial_ref_sys (srid, auth_name, auth_srid, srtext, proj4text) "
+                                 f"VALUES ({WORLD_SRID}, 'urbansg', {WORLD_SRID}, NULL, :proj)"), {"proj": origin.proj})
     return True
 
 

@@ -10,9 +10,9 @@ Create Date: 2026-12-22
 equidistant projection on WGS84 about the origin). It is written once (`urbansg db upgrade --origin`, `serve
 --origin`); graph_store/geodetic.py refuses a different second one.
 
-The views compute lon/lat when read: the world geometry rotated by the yaw, then ST_Transform from ``proj`` to
-WGS84 (both DuckDB spatial and PostGIS run PROJ on a definition given as text, so no spatial_ref_sys entry is
-needed). The origin is one fact about the whole frame, so every version of every node, current or as of any
+The views compute lon/lat when read: the world geometry rotated by the yaw, then ST_Transform to WGS84 from
+``proj`` (DuckDB spatial takes the PROJ text) or from SRID 910001 (PostGIS: the spatial_ref_sys entry with the same
+PROJ text, written with the origin; PostGIS caches a transformation per SRID, not per text). The origin is one fact about the whole frame, so every version of every node, current or as of any
 revision, takes its lon/lat from the same origin, including rows written before the origin was recorded. Without an
 origin the new columns are NULL. ``alt`` = z + ``altitude_m`` (the frame's curvature is ignored: 8 cm at 1 km).
 ``geom_wgs84`` is lon/lat (x = lon), SRID 4326 on PostGIS. The old columns keep their names and meaning; the new
@@ -28,30 +28,42 @@ branch_labels = None
 depends_on = None
 
 SQL_READER_ROLE = "urbansg_sql_reader"
+WORLD_SRID = 910001  # PostgreSQL: the world frame's spatial_ref_sys entry (written with the origin, graph_store/geodetic.py)
 BOX = "box_cx, box_cy, box_cz, box_sx, box_sy, box_sz, box_qw, box_qx, box_qy, box_qz"
-ORIGIN_VALUE = "(SELECT {column} FROM geodetic_origin)"
+# DuckDB reads the one origin row through a join; PostgreSQL through scalar subqueries, evaluated once per query
+# (InitPlans) and only when a query selects a geodetic column
+ORIGIN_JOIN = {"duckdb": " LEFT JOIN geodetic_origin o ON TRUE", "postgresql": ""}
+
+
+def _origin(dialect: str, column: str) -> str:
+    """A column of the origin row: NULL while the store has none."""
+    return f"o.{column}" if dialect == "duckdb" else f"(SELECT {column} FROM geodetic_origin)"
 
 
 def _wgs84(dialect: str, geom: str) -> str:
-    """``geom`` (world frame) in WGS84 lon/lat; NULL while the store has no origin (scalar subqueries are NULL)."""
-    target = "4326" if dialect == "postgresql" else "'OGC:CRS84'"  # OGC:CRS84: lon first, like GIS and RFC 7946
-    return (f"ST_Transform(ST_Rotate({geom}, {ORIGIN_VALUE.format(column='radians(yaw_deg)')}), "
-            f"{ORIGIN_VALUE.format(column='proj')}, {target})")
+    """``geom`` (world frame) in WGS84 lon/lat, NULL without an origin. DuckDB transforms from the stored PROJ
+    text (its transformation is made once per query); PostGIS from the origin's spatial_ref_sys entry, since it
+    would build a PROJ transformation per row from text (milliseconds each) but caches one per SRID."""
+    rotated = f"ST_Rotate({geom}, radians({_origin(dialect, 'yaw_deg')}))"
+    if dialect == "postgresql":
+        return f"ST_Transform(ST_SetSRID({rotated}, {_origin(dialect, str(WORLD_SRID))}), 4326)"
+    return f"ST_Transform({rotated}, {_origin(dialect, 'proj')}, 'OGC:CRS84')"  # OGC:CRS84: lon first, as in GIS
+
+
+def _geodetic_columns(dialect: str, x: str, y: str, z: str) -> tuple[str, str]:
+    """(lon, lat, alt columns; the geom_wgs84 column) of a point."""
+    point = _wgs84(dialect, f"ST_Point({x}, {y})")
+    return (f"ST_X({point}) AS lon, ST_Y({point}) AS lat, {z} + {_origin(dialect, 'altitude_m')} AS alt",
+            f"{point} AS geom_wgs84")
 
 
 def _node_history(dialect: str, geodetic: bool) -> str:
     box = ", ".join(f"v.{c.strip()}" for c in BOX.split(","))
-    inner = f"""
-        SELECT n.node_id, n.layer, n.kind, v.version, v.valid_from, v.valid_to, v.label, v.x, v.y, v.z, {box},
-               v.attributes, ST_Point(v.x, v.y) AS geom
-        FROM graph_nodes n JOIN graph_node_versions v ON v.node_id = n.node_id"""
-    if not geodetic:
-        return inner
+    lonlat, geom_wgs84 = _geodetic_columns(dialect, "v.x", "v.y", "v.z")
     return f"""
-        SELECT h.node_id, h.layer, h.kind, h.version, h.valid_from, h.valid_to, h.label, h.x, h.y, h.z,
-               ST_X(h.geom_wgs84) AS lon, ST_Y(h.geom_wgs84) AS lat,
-               h.z + {ORIGIN_VALUE.format(column='altitude_m')} AS alt, {BOX}, h.attributes, h.geom, h.geom_wgs84
-        FROM (SELECT i.*, {_wgs84(dialect, 'i.geom')} AS geom_wgs84 FROM ({inner}) i) h"""
+        SELECT n.node_id, n.layer, n.kind, v.version, v.valid_from, v.valid_to, v.label, v.x, v.y, v.z,
+               {lonlat + ', ' if geodetic else ''}{box}, v.attributes, ST_Point(v.x, v.y) AS geom{', ' + geom_wgs84 if geodetic else ''}
+        FROM graph_nodes n JOIN graph_node_versions v ON v.node_id = n.node_id{ORIGIN_JOIN[dialect] if geodetic else ''}"""
 
 
 LAYER_EXTRA = {
@@ -108,21 +120,16 @@ def _roads_select(dialect: str, current: bool, geodetic: bool) -> str:
         SELECT q.road_id, q.label, q.version, q.valid_from, q.valid_to, q.from_intersection, q.to_intersection,
                q.length_m, q.road_kind, q.x, q.y, q.z, q.lon, q.lat, q.alt, q.geom,
                {_wgs84(dialect, 'q.geom')} AS geom_wgs84, q.attributes
-        FROM ({select}) q"""
+        FROM ({select}) q{ORIGIN_JOIN[dialect]}"""
 
 
 def _poses_history(dialect: str, geodetic: bool) -> str:
-    if not geodetic:
-        return """
-        SELECT p.agent_id, p.seq, k.stamp, p.world_tx AS x, p.world_ty AS y, p.world_tz AS z,
-               p.world_qx AS qx, p.world_qy AS qy, p.world_qz AS qz, p.world_qw AS qw, p.revision,
-               ST_Point(p.world_tx, p.world_ty) AS geom
-        FROM keyframe_poses p JOIN keyframes k ON k.agent_id = p.agent_id AND k.seq = p.seq"""
+    lonlat, geom_wgs84 = _geodetic_columns(dialect, "p.world_tx", "p.world_ty", "p.world_tz")
     return f"""
-        SELECT h.agent_id, h.seq, h.stamp, h.x, h.y, h.z, ST_X(h.geom_wgs84) AS lon, ST_Y(h.geom_wgs84) AS lat,
-               h.z + {ORIGIN_VALUE.format(column='altitude_m')} AS alt, h.qx, h.qy, h.qz, h.qw, h.revision, h.geom,
-               h.geom_wgs84
-        FROM (SELECT i.*, {_wgs84(dialect, 'i.geom')} AS geom_wgs84 FROM ({_poses_history(dialect, False)}) i) h"""
+        SELECT p.agent_id, p.seq, k.stamp, p.world_tx AS x, p.world_ty AS y, p.world_tz AS z,{' ' + lonlat + ',' if geodetic else ''}
+               p.world_qx AS qx, p.world_qy AS qy, p.world_qz AS qz, p.world_qw AS qw, p.revision,
+               ST_Point(p.world_tx, p.world_ty) AS geom{', ' + geom_wgs84 if geodetic else ''}
+        FROM keyframe_poses p JOIN keyframes k ON k.agent_id = p.agent_id AND k.seq = p.seq{ORIGIN_JOIN[dialect] if geodetic else ''}"""
 
 
 POSES = """SELECT h.* FROM poses_history h
@@ -171,3 +178,5 @@ def upgrade() -> None:
 def downgrade() -> None:
     _recreate_views(geodetic=False)
     op.drop_table("geodetic_origin")
+    if op.get_bind().dialect.name == "postgresql":
+        op.execute(f"DELETE FROM spatial_ref_sys WHERE srid = {WORLD_SRID}")

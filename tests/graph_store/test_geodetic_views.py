@@ -129,3 +129,9 @@ def test_downgrade_to_0009_and_up_again_keeps_the_graph(store, world):
     assert rows(store, "SELECT x, y FROM objects") == [(1010.0, 480.0)]
     assert upgrade_engine(store.engine) == "0010"
     assert rows(store, "SELECT lon FROM objects") == [(None,)]  # the origin went with its table
+    elsewhere = GeodeticOrigin(-33.87, 151.21)
+    assert record_origin(store, elsewhere, "test") is True  # a new origin, and the views follow it
+    (lon, lat), = rows(store, "SELECT lon, lat FROM objects")
+    azimuth, _, distance = GEOD.inv(elsewhere.lon, elsewhere.lat, lon, lat)
+    assert distance == pytest.approx(math.hypot(1010.0, 480.0), abs=TOL_M)
+    assert azimuth == pytest.approx(math.degrees(math.atan2(1010.0, 480.0)), abs=1e-6)
