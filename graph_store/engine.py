@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import glob
 import os
+import time
 from pathlib import Path
 
 import sqlalchemy as sa
@@ -62,7 +63,31 @@ def create_store_engine(url: str, *, read_only: bool = False) -> sa.Engine:
         import psycopg  # noqa: F401
     except ImportError:
         raise StoreError("a PostgreSQL store needs the PostgreSQL driver: pip install 'urbansg[postgres]'") from None
-    return sa.create_engine(url, pool_pre_ping=True, pool_size=8, max_overflow=8)
+    engine = sa.create_engine(url, pool_size=8, max_overflow=8)
+    _ping_when_idle(engine, PING_AFTER_IDLE_S)
+    return engine
+
+
+PING_AFTER_IDLE_S = 1.0  # a pooled PostgreSQL connection idle longer than this is pinged before use
+
+
+def _ping_when_idle(engine: sa.Engine, idle_s: float) -> None:
+    """SQLAlchemy's ``pool_pre_ping`` costs a round trip on every checkout: as much as a whole 50 m radius query
+    (about 0.4 ms). A connection that was in use within the last ``idle_s`` is trusted; an older one is pinged, and
+    one that fails is replaced before the caller sees it (``DisconnectionError``: the pool retries the checkout), as
+    after a database restart or a terminated backend."""
+    @sa.event.listens_for(engine, "checkin")
+    def _checked_in(dbapi_connection, record):
+        record.info["checked_in_at"] = time.monotonic()
+
+    @sa.event.listens_for(engine, "checkout")
+    def _checked_out(dbapi_connection, record, proxy):
+        if time.monotonic() - record.info.get("checked_in_at", float("-inf")) <= idle_s:
+            return
+        try:
+            engine.dialect.do_ping(dbapi_connection)
+        except Exception as exc:  # any driver error: the connection is unusable
+            raise sa.exc.DisconnectionError(f"stale pooled connection: {exc}") from exc
 
 
 def _duckdb_engine(url: str, *, read_only: bool) -> sa.Engine:

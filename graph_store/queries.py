@@ -116,6 +116,9 @@ _CURRENT_SELECT = ("SELECT v.node_id, v.version, v.valid_from, NULL AS valid_to,
                    f"({CURRENT_REVISION_SQL}) AS answered_at")
 _AS_OF_SELECT = ("SELECT v.node_id, v.version, v.valid_from, v.valid_to, NULL AS layer, NULL AS kind, v.label, v.x, "
                  f"v.y, v.z, {_BOX}, v.attributes, NULL AS answered_at")
+# PostgreSQL: layer and kind joined in by primary key in the same statement (one round trip instead of two)
+_AS_OF_SELECT_JOINED = _AS_OF_SELECT.replace("NULL AS layer, NULL AS kind", "n.layer, n.kind")
+_NODES_JOIN = " JOIN graph_nodes n ON n.node_id = v.node_id"
 
 
 @lru_cache(maxsize=256)
@@ -132,8 +135,9 @@ class SearchResult:
 
 def search_nodes(conn: sa.Connection, search: NodeSearch) -> SearchResult:
     """The matching nodes in ONE statement for current searches (graph_current_nodes carries layer and kind, and
-    the current graph revision is read in the same statement); as-of searches read graph_node_versions and then
-    the layers and kinds of the result nodes by primary key."""
+    the current graph revision is read in the same statement); as-of searches read graph_node_versions, joined
+    with graph_nodes on PostgreSQL, and on DuckDB followed by a primary-key lookup of the result nodes' layers
+    and kinds (cheaper there than the join)."""
     params: dict = {}
     where, distance = _where(search, conn.dialect.name, params)
     order = "v.node_id"
@@ -144,10 +148,11 @@ def search_nodes(conn: sa.Connection, search: NodeSearch) -> SearchResult:
     elif distance is not None:
         order = f"{distance}, v.node_id"
     limit = min(search.limit, search.k) if search.k is not None else search.limit
-    select = _CURRENT_SELECT if search.revision is None else _AS_OF_SELECT
+    joined = search.revision is not None and conn.dialect.name == "postgresql"
+    select = _CURRENT_SELECT if search.revision is None else _AS_OF_SELECT_JOINED if joined else _AS_OF_SELECT
     dist_col = f", {distance} AS query_distance" if distance else ", NULL AS query_distance"
     where_sql = f" WHERE {' AND '.join(where)}" if where else ""
-    base = f"{select}{dist_col} FROM {_from(search)}{where_sql}"
+    base = f"{select}{dist_col} FROM {_from(search)}{_NODES_JOIN if joined else ''}{where_sql}"
     rows = None
     if search.k is None:
         # Filters select few rows: fetch up to limit + 1 unordered and sort them here, by the same keys
@@ -164,6 +169,8 @@ def search_nodes(conn: sa.Connection, search: NodeSearch) -> SearchResult:
         rows = conn.execute(_text(f"{base} ORDER BY {order} LIMIT :lim"), params).all()
     if search.revision is None:
         return SearchResult(rows[0][_ANSWERED_AT] if rows else None, [_node_row(r, None) for r in rows])
+    if joined:
+        return SearchResult(None, [_node_row(r, search.revision) for r in rows])
     kinds = _layers_and_kinds(conn, [r[0] for r in rows])
     return SearchResult(None, [_node_row(r, search.revision, kinds) for r in rows])
 

@@ -78,7 +78,12 @@ class _PostgresLock:
 
     def release(self) -> None:
         if self.conn is not None:
-            self.conn.invalidate()  # closes the session, which ends the lock; never back into the pool
+            try:  # unlocked before the session closes: closing ends the lock only once the backend has exited,
+                # and a worker taking the role right after would find it still held
+                self.conn.execute(sa.text("SELECT pg_advisory_unlock(:key)"), {"key": self.key})
+            except sa.exc.DBAPIError:
+                pass  # the session is gone already (terminated): so is its lock
+            self.conn.invalidate()  # closes the session; never back into the pool
             self.conn.close()
             self.conn = None
 
