@@ -49,8 +49,19 @@ QUICK: dict[str, list[str]] = {
 }
 
 
+def cpu_model() -> str:
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
 def machine() -> dict:
-    return {"python": sys.version.split()[0], "platform": platform.platform(), "cpus": os.cpu_count(),
+    return {"python": sys.version.split()[0], "platform": platform.platform(), "cpu_model": cpu_model(),
+            "cpus": os.cpu_count(),
             "memory_gib": round(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30, 1),
             "load_average_at_start": os.getloadavg()}
 
@@ -72,6 +83,8 @@ def main(argv=None) -> int:
     parser.add_argument("--only", help="comma-separated subset of " + ",".join(BENCHMARKS))
     parser.add_argument("--quick", action="store_true", help="smaller sizes (same code paths)")
     parser.add_argument("--out", default=str(Path(__file__).with_name("results.json")))
+    parser.add_argument("--write-docs", action=argparse.BooleanOptionalAction, default=True,
+                        help="put the peers-and-floors table into docs/BENCHMARKS.md (bench/summary.py)")
     args = parser.parse_args(argv)
     names = args.only.split(",") if args.only else list(BENCHMARKS)
     unknown = set(names) - set(BENCHMARKS)
@@ -83,6 +96,12 @@ def main(argv=None) -> int:
     for name in names:
         results["benchmarks"][name] = run_one(name, table[name])
         Path(args.out).write_text(json.dumps(results, indent=1, default=_jsonable))  # partial results survive
+    from bench.summary import table, write_docs
+
+    summary = table(results)
+    print("\n" + summary)
+    if args.write_docs:
+        write_docs(summary)
     failed = [n for n, r in results["benchmarks"].items() if "error" in r]
     print(f"\nresults: {args.out}" + (f"; FAILED: {', '.join(failed)}" if failed else ""))
     return 1 if failed else 0

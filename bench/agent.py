@@ -4,7 +4,9 @@ Speed (default): frames/s on the real KITTI scans (~120k points, label-derived d
 simulated HDL-32E sweeps in the Oxford world (simulated detections, four cameras), split into
 preprocessing / odometry / perception, for the current defaults, two variants (2 small_gicp threads,
 VGICP) and the previous pipeline (``previous_config``), all in the same run; frames/s and CPU are also
-given as ratios against the previous pipeline. Frames are loaded or generated before timing.
+given as ratios against the previous pipeline. Frames are loaded or generated before timing. The floor in the
+same run: small_gicp alone registering the same scans frame to frame (``small_gicp_floor``), against the CPU of the
+agent's preprocessing + odometry stages and of its whole pipeline.
 
 How it is measured (the 2 cores are shared with other jobs): each variant runs ``--repeats`` times and
 the minimum is reported, separately for the wall time per frame, the process CPU time per frame
@@ -105,6 +107,42 @@ def measure(name: str, frames: Frames, detector, repeats: int = 3) -> dict[str, 
     return out
 
 
+def small_gicp_floor(frames, repeats: int = 3) -> dict:
+    """The floor of the odometry stages: small_gicp alone registering the same scans frame to frame (its own
+    preprocessing: the raw points voxelised on the agent's registration grid, the agent's neighbours for
+    covariances; GICP with the agent's gate, one thread, the previous motion as the guess). Process CPU ms per
+    frame, the minimum of ``repeats`` runs."""
+    import small_gicp
+
+    o = OdometryConfig()
+    clouds = [np.ascontiguousarray(f.points[:, :3], dtype=np.float64) for f in frames]
+    best = float("inf")
+    for _ in range(repeats):
+        c0 = time.process_time()
+        target, delta = None, np.eye(4)
+        for points in clouds:
+            cloud, tree = small_gicp.preprocess_points(points, o.voxel_size_m, o.num_neighbors, o.num_threads)
+            if target is not None:
+                result = small_gicp.align(target[0], cloud, target[1], delta,
+                                          max_correspondence_distance=o.max_correspondence_m, num_threads=o.num_threads)
+                delta = np.asarray(result.T_target_source)
+            target = (cloud, tree)
+        best = min(best, time.process_time() - c0)
+    return {"cpu_ms_per_frame": 1e3 * best / len(clouds)}
+
+
+def _with_floor(name: str, frames: list, figures: dict, repeats: int) -> dict:
+    floor = small_gicp_floor(frames, repeats)
+    current = figures["current (defaults)"]
+    odometry_cpu = current["stage_cpu_ms"]["preprocess"] + current["stage_cpu_ms"]["odometry"]
+    floor["odometry_stages_vs_floor"] = odometry_cpu / floor["cpu_ms_per_frame"]
+    floor["process_vs_floor"] = current["process_cpu_ms"] / floor["cpu_ms_per_frame"]
+    print(f"{name:>28} | floor: small_gicp alone {floor['cpu_ms_per_frame']:.1f} ms CPU/frame; the agent's preprocessing "
+          f"+ odometry {odometry_cpu:.1f} ms (x{floor['odometry_stages_vs_floor']:.2f}), its whole pipeline "
+          f"{current['process_cpu_ms']:.1f} ms (x{floor['process_vs_floor']:.2f})")
+    return {**figures, "floor_small_gicp_alone": floor}
+
+
 def speed(sim_frames: int, repeats: int = 3) -> dict:
     from urbansg.sources.kitti import KittiSequence
     from urbansg.sources.spec import open_dataset
@@ -114,13 +152,15 @@ def speed(sim_frames: int, repeats: int = 3) -> dict:
         source = KittiSequence(DATA / "kitti_mini" / seq)
         frames = [source.frame(i) for i in range(len(source))]
         print(f"KITTI {seq}: {len(frames)} scans, {np.mean([len(f.points) for f in frames]):.0f} points each")
-        results[f"kitti_{seq}"] = measure(f"KITTI {seq} (labels detector)", Frames(frames, seq), LabelDetector, repeats)
+        figures = measure(f"KITTI {seq} (labels detector)", Frames(frames, seq), LabelDetector, repeats)
+        results[f"kitti_{seq}"] = _with_floor(f"KITTI {seq}", frames, figures, repeats)
     if sim_frames > 0:
         t0 = time.perf_counter()
         sim = list(open_dataset(OXFORD, agent=0, agents=1, frames=sim_frames, width=320, height=180))
         print(f"Oxford sim: {len(sim)} sweeps, {np.mean([len(f.points) for f in sim]):.0f} returns each, "
               f"4 cameras 320x180 (generated in {time.perf_counter() - t0:.0f} s, not timed)")
-        results["oxford_sim"] = measure("Oxford sim (sim detector)", Frames(sim, "oxford"), SimulatedDetector, repeats)
+        figures = measure("Oxford sim (sim detector)", Frames(sim, "oxford"), SimulatedDetector, repeats)
+        results["oxford_sim"] = _with_floor("Oxford sim", sim, figures, repeats)
     return results
 
 

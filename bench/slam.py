@@ -178,6 +178,12 @@ def main(argv=None) -> dict:
               f"{1e3 / per_kf:.0f} |", flush=True)
         out["sizes"][n] = {"scancontext": s, "optimisation": o, "per_keyframe_ms": per_kf, "keyframes_per_s": 1e3 / per_kf,
                            "ratio_faiss_vs_ckdtree": s["ckdtree"][0] / max(s["faiss"][0], 1e-9)}
+    costs = {n: r["per_keyframe_ms"] for n, r in out["sizes"].items() if "per_keyframe_ms" in r}
+    if len(costs) > 1:
+        base = min(costs)
+        out["per_keyframe_ratio_to_smallest"] = {n: c / costs[base] for n, c in costs.items()}
+        print(f"per-keyframe cost as a ratio to {base:,} keyframes (flat: <= 1.5x at the largest): " + ", ".join(
+            f"{n:,}: x{c / costs[base]:.2f}" for n, c in costs.items()), flush=True)
     return out
 
 
