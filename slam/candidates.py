@@ -31,6 +31,9 @@ class ScanContextIndex:
         if backend == "faiss":
             import faiss
 
+            # one query vector at a time gains nothing from OpenMP; its spinning threads fought GTSAM's TBB workers
+            # for the two cores (a 20k-keyframe search went from 0.2 to 16 ms at p95: docs/BENCHMARKS.md, SLAM)
+            faiss.omp_set_num_threads(1)
             self._faiss = faiss.IndexFlatL2(params.rings)
         elif backend != "brute":
             raise ValueError(f"ring-key search backend {backend!r}: expected 'faiss' or 'brute'")
