@@ -39,7 +39,7 @@ QUICK: dict[str, list[str]] = {
     "agent": ["--repeats", "1", "--sim-frames", "20"],
     "odometry": ["--quick", "--variants", "default,previous"],
     "odometry_peers": ["--quick", "--repeats", "1"],
-    "slam": ["--sizes", "5000"],
+    "slam": ["--sizes", "5000,20000"],  # the ratio at 20k; 50k in the full run
     "scenegraph": ["--observations", "10000", "--moves", "1000,10000"],
     "query": ["--versions", "200000", "--queries", "100"],
     "demo": ["--frames", "200"],
