@@ -6,6 +6,13 @@ depends on the order in which keyframes reach the worker (docs/SLAM.md, "Arrival
 
 ``lag``: each agent's keyframes arrive in its own order, delayed by a random lag per agent (0 .. ``--max-lag`` s),
 one replay per seed; the world is the demo's showcase unless ``--spec`` names the run's simulation.
+
+Against the ground truth, each replay also prints the loop closures' precision (right / accepted; wrong: more than
+1 m or 3 deg off the true relative pose) and recall over *revisits*: keyframes within ``--revisit-m`` (5 m) of a
+keyframe of another agent, or of their own agent's from at least ``--revisit-travel-m`` (50 m of driving) earlier,
+counted as found when an accepted loop edge touches the keyframe or one of its ``--revisit-slack`` neighbours in its
+agent's sequence (a loop closure is made once per stretch of a revisit, not at every keyframe of it). And the Scan
+Context query and GICP verification cost per keyframe, from the worker's own timings in its revisions.
 """
 from __future__ import annotations
 
@@ -61,7 +68,45 @@ def ground_truth(spec: str, keyframes: list) -> dict:
     return {(k.agent_id, k.seq): sim.gt_T_world_lidar(index[k.agent_id], k.stamp - offset) for k in keyframes}
 
 
-def summary(maps: dict, edges: list, gt: dict | None) -> list[str]:
+def revisits(gt: dict, radius_m: float, min_travel_m: float) -> set:
+    """The keyframes (agent, seq) where a loop closure is possible (see the module docstring): both keyframes of a
+    close pair of two agents, the later one of a close pair of one agent far apart along its drive."""
+    import numpy as np
+    from scipy.spatial import cKDTree
+
+    keys = sorted(gt)  # by agent, then seq
+    xy = np.array([gt[k][:2, 3] for k in keys])
+    travel = np.zeros(len(keys))
+    for i in range(1, len(keys)):
+        if keys[i][0] == keys[i - 1][0]:
+            travel[i] = travel[i - 1] + float(np.linalg.norm(xy[i] - xy[i - 1]))
+    out = set()
+    for i, j in cKDTree(xy).query_pairs(radius_m):
+        if keys[i][0] != keys[j][0]:
+            out |= {keys[i], keys[j]}
+        elif abs(travel[i] - travel[j]) >= min_travel_m:
+            out.add(keys[max(i, j)])
+    return out
+
+
+def loop_recall(edges: list, places: set, slack: int) -> float:
+    touched = {k for e in edges for k in (e.target, e.source)}
+    found = sum(any((a, s + d) in touched for d in range(-slack, slack + 1)) for a, s in places)
+    return found / len(places) if places else float("nan")
+
+
+def loop_cost_ms(url: str) -> dict:
+    """Scan Context and verification milliseconds per keyframe over the replay's revisions."""
+    with open_store(url, read_only=True) as store:
+        revs = store.pose_revisions_after(0)
+    keyframes = sum(r.diagnostics.get("keyframes", 0) for r in revs)
+    total = Counter()
+    for r in revs:
+        total.update(r.diagnostics.get("timings_ms", {}))
+    return {k: v / keyframes for k, v in total.items()} if keyframes else {}
+
+
+def summary(maps: dict, edges: list, gt: dict | None, places: set | None = None, slack: int = 2) -> list[str]:
     from urbansg.evaluation.report import loop_edge_error
 
     counts = Counter((e.target_agent, e.source_agent, e.joined) for e in edges)
@@ -73,6 +118,10 @@ def summary(maps: dict, edges: list, gt: dict | None) -> list[str]:
         wrong = [(e.target, e.source, round(t, 2), round(r, 1)) for e, (t, r) in zip(edges, errors)
                  if t > WRONG_M or r > WRONG_DEG]
         lines.append(f"  wrong loops (> {WRONG_M:g} m or {WRONG_DEG:g} deg): {len(wrong)} {wrong[:5]}")
+        if places is not None:
+            precision = 1 - len(wrong) / len(edges) if edges else float("nan")
+            lines.append(f"  loop closures: precision {precision:.3f} ({len(edges) - len(wrong)}/{len(edges)}), recall "
+                         f"{loop_recall(edges, places, slack):.3f} over {len(places)} revisit keyframes")
     return lines
 
 
@@ -84,6 +133,10 @@ def main() -> None:
     parser.add_argument("--max-lag", type=float, default=20.0, help="largest lag of an agent (s) with --order lag")
     parser.add_argument("--spec", default=None, help="the run's simulation (default: the demo's showcase); "
                                                      "'none' skips the ground truth")
+    parser.add_argument("--revisit-m", type=float, default=5.0, help="a revisit: keyframes this close (m, truth)")
+    parser.add_argument("--revisit-travel-m", type=float, default=50.0,
+                        help="... of one agent: at least this much driving apart")
+    parser.add_argument("--revisit-slack", type=int, default=2, help="neighbour keyframes that count as found")
     parser.add_argument("--out", default="/tmp/slam-replay")
     args = parser.parse_args()
     keyframes = stored_keyframes(f"duckdb:///{Path(args.store).resolve()}")
@@ -91,6 +144,7 @@ def main() -> None:
         from urbansg.demo import DemoConfig
         args.spec = DemoConfig().spec()
     gt = None if args.spec == "none" else ground_truth(args.spec, keyframes)
+    places = None if gt is None else revisits(gt, args.revisit_m, args.revisit_travel_m)
     orders = {"arrival": [keyframes], "stamp": [sorted(keyframes, key=lambda k: (k.stamp, k.agent_id))],
               "lag": [lagged_order(keyframes, s, args.max_lag) for s in range(args.seeds)]}[args.order]
     joined = 0
@@ -98,10 +152,13 @@ def main() -> None:
         out = Path(args.out) / str(i)
         shutil.rmtree(out, ignore_errors=True)
         out.mkdir(parents=True)
-        maps, edges = replay(order, f"duckdb:///{out / 'replay.duckdb'}")
+        url = f"duckdb:///{out / 'replay.duckdb'}"
+        maps, edges = replay(order, url)
         joined += len(set(maps.values())) == 1
+        cost = loop_cost_ms(url)
         print(f"{len(order)} keyframes in {args.order} order{f' (seed {i})' if args.order == 'lag' else ''}; "
-              + "\n".join(summary(maps, edges, gt)), flush=True)
+              + "\n".join(summary(maps, edges, gt, places, args.revisit_slack))
+              + "\n  per keyframe: " + ", ".join(f"{k} {v:.1f} ms" for k, v in sorted(cost.items())), flush=True)
     print(f"all maps joined in {joined} of {len(orders)} orders")
 
 
