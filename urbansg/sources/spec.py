@@ -9,7 +9,9 @@
 
 Sim query keys (and keyword options, which win): seed, agents, frames, cameras, width, height, hfov,
 speed, corner_accel, stagger, blocks, nthreads, mask_stride, routes, rolling (1: the LiDAR sweep rolls with the
-vehicle, motion distortion as a real spinning sensor has; sim.lidar), trajectory (TUM file; repeatable as a list).
+vehicle, motion distortion as a real spinning sensor has; sim.lidar), trajectory (TUM file; repeatable as a list),
+street_trees (procedural: kerb trees planted every this many metres where a slot is free, all of them; default:
+one slot in four of every 20 m).
 """
 from __future__ import annotations
 
@@ -20,7 +22,7 @@ from urllib.parse import parse_qsl
 from urbansg.sources.base import DatasetError, FrameSource
 
 _INT_KEYS = {"seed", "agents", "frames", "cameras", "width", "height", "blocks", "nthreads", "mask_stride", "rolling"}
-_FLOAT_KEYS = {"hfov", "speed", "stagger", "corner_accel"}
+_FLOAT_KEYS = {"hfov", "speed", "stagger", "corner_accel", "street_trees"}
 
 
 @dataclass(frozen=True)
@@ -66,15 +68,16 @@ def parse_spec(spec: str) -> DatasetSpec:
 
 
 @lru_cache(maxsize=4)
-def _world(kind: str, path: str | None, seed: int, blocks: int):
+def _world(kind: str, path: str | None, seed: int, blocks: int, street_trees: float | None = None):
     from urbansg.sources.sim.osm import osm_layout
     from urbansg.sources.sim.procedural import procedural_layout
     from urbansg.sources.sim.world import WorldParams, build_world
 
     if kind == "sim-osm":
         return build_world(osm_layout(path, seed=seed), seed=seed)
-    return build_world(procedural_layout(seed, blocks=(blocks, blocks)), seed=seed,
-                       params=WorldParams(street_tree_probability=0.25))
+    trees = (WorldParams(street_tree_probability=0.25) if street_trees is None
+             else WorldParams(street_tree_probability=1.0, street_tree_spacing=float(street_trees)))
+    return build_world(procedural_layout(seed, blocks=(blocks, blocks)), seed=seed, params=trees)
 
 
 def build_simulation(spec: str, **opts):
@@ -89,7 +92,7 @@ def build_simulation(spec: str, **opts):
     if "trajectory" in o:
         o["trajectories"] = [o.pop("trajectory")] if isinstance(o.get("trajectory"), str) else list(o.pop("trajectory"))
     seed = int(o.get("seed", 1))
-    world = _world(parsed.kind, parsed.path, seed, int(o.get("blocks", 5)))
+    world = _world(parsed.kind, parsed.path, seed, int(o.get("blocks", 5)), o.get("street_trees"))
     config = SimConfig(
         seed=seed, agents=int(o.get("agents", 3)), frames=int(o.get("frames", 50)), cameras=int(o.get("cameras", 4)),
         camera_width=int(o.get("width", 640)), camera_height=int(o.get("height", 360)),

@@ -94,3 +94,23 @@ def test_agent1_follows_agent0_early_and_agent2_meets_them_only_the_opposite_way
     # and agent 2 gets there after agent 1 has passed
     t2 = tracks[2][0]
     assert t2[a].min() > tracks[1][0][0]
+
+
+def test_street_trees_plant_kerb_trees_at_the_given_spacing():
+    """``street_trees=S`` (spec key): kerb trees every S m wherever a slot is free, instead of one slot in four of
+    every 20 m; the rest of the world is the same."""
+    from collections import Counter
+
+    from scipy.spatial import cKDTree
+
+    from urbansg.demo import DemoConfig
+    from urbansg.sources.spec import build_simulation
+
+    default = build_simulation(DemoConfig().spec(), cameras=0).world.objects
+    dense = build_simulation(DemoConfig(street_trees=6.0).spec(), cameras=0).world.objects
+    kinds, dense_kinds = Counter(o.kind for o in default), Counter(o.kind for o in dense)
+    assert dense_kinds["tree"] > 4 * kinds["tree"]
+    assert {k: v for k, v in dense_kinds.items() if k != "tree"} == {k: v for k, v in kinds.items() if k != "tree"}
+    trees = np.array([o.center[:2] for o in dense if o.kind == "tree"])
+    gaps = cKDTree(trees).query(trees, k=2)[0][:, 1]
+    assert np.median(gaps) <= 6.5  # most trees have a neighbour about one spacing away (park trees aside)
