@@ -75,6 +75,17 @@ def agent_process(address: str, agent: str, token: str, n: int, n_points: int, m
         results.put((agent, ok, time.monotonic() - t0, latencies))
 
 
+def _gather(ctx, target, args_list: list[tuple], results, timeout_s: float) -> list:
+    """One process per argument tuple; the result each puts on ``results``."""
+    procs = [ctx.Process(target=target, args=args) for args in args_list]
+    for p in procs:
+        p.start()
+    rows = [results.get(timeout=timeout_s) for _ in procs]
+    for p in procs:
+        p.join(30)
+    return rows
+
+
 def run_case(db_url: str, mode: str, n: int, n_points: int, rate: float = 0.0) -> dict:
     upgrade_to_head(db_url)
     tokens = {a: secrets.token_hex(8) for a in AGENTS}
@@ -87,13 +98,8 @@ def run_case(db_url: str, mode: str, n: int, n_points: int, rate: float = 0.0) -
         ctx = mp.get_context("spawn")
         results = ctx.Queue()
         start_at = time.time() + 3.0  # after every agent has generated its scans and registered
-        procs = [ctx.Process(target=agent_process, args=(f"127.0.0.1:{port}", a, tokens[a], n, n_points, mode,
-                                                           start_at, results, rate)) for a in AGENTS]
-        for p in procs:
-            p.start()
-        rows = [results.get(timeout=900) for _ in procs]
-        for p in procs:
-            p.join(30)
+        rows = _gather(ctx, agent_process, [(f"127.0.0.1:{port}", a, tokens[a], n, n_points, mode, start_at, results,
+                                             rate) for a in AGENTS], results, 900)
     finally:
         server.send_signal(signal.SIGTERM)
         server.wait(60)
@@ -188,13 +194,7 @@ def grpc_floor(n: int, n_points: int) -> dict:
     try:
         ready.wait(30)
         start_at = time.time() + 2.0
-        clients = [ctx.Process(target=_echo_client, args=(port, n, n_points * 16 + 120, start_at, results))
-                   for _ in AGENTS]
-        for c in clients:
-            c.start()
-        rows = [results.get(timeout=600) for _ in clients]
-        for c in clients:
-            c.join(30)
+        rows = _gather(ctx, _echo_client, [(port, n, n_points * 16 + 120, start_at, results)] * len(AGENTS), results, 600)
     finally:
         server.kill()
     acked, wall = sum(r[0] for r in rows), max(r[1] for r in rows)
