@@ -148,6 +148,9 @@ def resolve_identities(old: dict[int, FusedObject], comps: list[frozenset], geom
     events += [FusionEvent("split", s, tuple(sorted(p))) for s, p in parts_of.items()]
     events += [FusionEvent("create", i) for i in created]
     events += [FusionEvent("delete", i) for i in deleted]
-    events.sort(key=lambda e: (EVENT_ORDER.index(e.kind), e.object_id))
+    # within a kind by the least observation id of the subject, not by its id: ids are the fusion state's own and
+    # a builder restarted from the store numbers its objects afresh, observation ids are the store's
+    least = {ids[ci]: min(comp) for ci, comp in enumerate(comps)} | {oid: min(old[oid].members) for oid in deleted}
+    events.sort(key=lambda e: (EVENT_ORDER.index(e.kind), least[e.object_id], e.object_id))
     removed = tuple(sorted([*deleted, *(a for group in absorbed_by.values() for a in group)]))
     return Resolution(tuple(events), tuple(current), tuple(changed), removed)
