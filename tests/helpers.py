@@ -159,3 +159,77 @@ def write_pointcloud_bag(path, scans, stamps, *, ros1: bool = False, storage: st
             writer.write(connection, int(stamp * 1e9), typestore.serialize_cdr(message(scan, stamp, seq),
                                                                                PointCloud2.__msgtype__))
     return path
+
+
+def write_camera_bag(path, scans, stamps, images, image_stamps, *, K, tf_chain, ros1: bool = False,
+                     encoding: str = "bgr8"):
+    """A ROS bag (ROS 2 sqlite3, or ROS 1) with PointCloud2 on /points (frame "lidar"), Image on /cam/image and one
+    CameraInfo on /cam/info (frame "camera"), and /tf_static holding ``tf_chain``: [(parent, child, 4x4 T_parent_child)]."""
+    from rosbags.typesys import Stores, get_typestore
+    from scipy.spatial.transform import Rotation
+
+    typestore = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
+    if ros1:  # rosbags' noetic store has no tf2_msgs; a ROS 1 bag carries each definition, so readers need none
+        from rosbags.typesys import get_types_from_msg
+
+        typestore.register(get_types_from_msg("geometry_msgs/TransformStamped[] transforms", "tf2_msgs/msg/TFMessage"))
+    t = typestore.types
+    Header, Time = t["std_msgs/msg/Header"], t["builtin_interfaces/msg/Time"]
+    PointField, PointCloud2 = t["sensor_msgs/msg/PointField"], t["sensor_msgs/msg/PointCloud2"]
+    Image, CameraInfo = t["sensor_msgs/msg/Image"], t["sensor_msgs/msg/CameraInfo"]
+    TFMessage, TransformStamped = t["tf2_msgs/msg/TFMessage"], t["geometry_msgs/msg/TransformStamped"]
+    Transform, Vector3, Quaternion = (t["geometry_msgs/msg/Transform"], t["geometry_msgs/msg/Vector3"],
+                                      t["geometry_msgs/msg/Quaternion"])
+    RegionOfInterest = t["sensor_msgs/msg/RegionOfInterest"]
+
+    def header(stamp, frame, seq=0):
+        sec = int(stamp)
+        time = Time(sec=sec, nanosec=int(round((stamp - sec) * 1e9)))
+        return Header(seq=seq, stamp=time, frame_id=frame) if ros1 else Header(stamp=time, frame_id=frame)
+
+    layout = [PointField(name=n, offset=4 * k, datatype=PointField.FLOAT32, count=1)
+              for k, n in enumerate(("x", "y", "z", "intensity"))]
+    messages = []  # (topic, msgtype, stamp, message)
+    for seq, (scan, stamp) in enumerate(zip(scans, stamps)):
+        data = np.ascontiguousarray(scan, dtype="<f4").view(np.uint8).reshape(-1)
+        messages.append(("/points", PointCloud2.__msgtype__, stamp, PointCloud2(
+            header=header(stamp, "lidar", seq), height=1, width=len(scan), fields=layout, is_bigendian=False,
+            point_step=16, row_step=16 * len(scan), data=data, is_dense=True)))
+    for seq, (img, stamp) in enumerate(zip(images, image_stamps)):
+        h, w, c = img.shape
+        messages.append(("/cam/image", Image.__msgtype__, stamp, Image(
+            header=header(stamp, "camera", seq), height=h, width=w, encoding=encoding, is_bigendian=0, step=w * c,
+            data=np.ascontiguousarray(img).reshape(-1))))
+    h, w = images[0].shape[:2]
+    P = np.array([[K[0, 0], 0, K[0, 2], 0], [0, K[1, 1], K[1, 2], 0], [0, 0, 1, 0]], float)
+    names = ("D", "K", "R", "P") if ros1 else ("d", "k", "r", "p")
+    info = dict(zip(names, (np.zeros(5), K.reshape(-1).astype(float), np.eye(3).reshape(-1), P.reshape(-1))))
+    messages.append(("/cam/info", CameraInfo.__msgtype__, stamps[0], CameraInfo(
+        header=header(stamps[0], "camera"), height=h, width=w, distortion_model="plumb_bob", binning_x=0, binning_y=0,
+        roi=RegionOfInterest(x_offset=0, y_offset=0, height=0, width=0, do_rectify=False), **info)))
+    transforms = []
+    for parent, child, T in tf_chain:
+        q = Rotation.from_matrix(T[:3, :3]).as_quat()
+        transforms.append(TransformStamped(header=header(stamps[0], parent), child_frame_id=child, transform=Transform(
+            translation=Vector3(x=T[0, 3], y=T[1, 3], z=T[2, 3]), rotation=Quaternion(x=q[0], y=q[1], z=q[2], w=q[3]))))
+    messages.append(("/tf_static", TFMessage.__msgtype__, stamps[0], TFMessage(transforms=transforms)))
+    messages.sort(key=lambda m: m[2])
+    if ros1:
+        from rosbags.rosbag1 import Writer
+
+        with Writer(path) as writer:
+            conns = {}
+            for topic, msgtype, stamp, msg in messages:
+                if topic not in conns:
+                    conns[topic] = writer.add_connection(topic, msgtype, typestore=typestore)
+                writer.write(conns[topic], int(stamp * 1e9), typestore.serialize_ros1(msg, msgtype))
+        return path
+    from rosbags.rosbag2 import Writer
+
+    with Writer(path, version=9) as writer:
+        conns = {}
+        for topic, msgtype, stamp, msg in messages:
+            if topic not in conns:
+                conns[topic] = writer.add_connection(topic, msgtype, typestore=typestore)
+            writer.write(conns[topic], int(stamp * 1e9), typestore.serialize_cdr(msg, msgtype))
+    return path

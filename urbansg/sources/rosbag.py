@@ -4,8 +4,10 @@ ROS 2 bag folder (sqlite3 or MCAP storage) through the ``rosbags`` package, and 
 
 Without ``topic`` the bag must hold exactly one PointCloud2 topic. Points need float ``x``, ``y``, ``z`` fields;
 ``intensity`` is kept when present (any numeric type), else 0; non-finite points (a non-dense cloud's holes) are
-dropped. Stamps are the messages' header stamps. No cameras, no ground truth. A missing topic, a cloud without x, y, z
-or a file rosbags cannot read is a one-line DatasetError saying which.
+dropped. Stamps are the messages' header stamps. With ``image=`` and ``camera_info=`` topics each frame carries the
+camera image nearest its stamp (``urbansg.sources.rosbag_camera``: intrinsics from CameraInfo, the lidar -> camera
+transform from ``/tf_static``). No ground truth. A missing topic, a cloud without x, y, z, a camera without its
+transform or a file rosbags cannot read is a one-line DatasetError saying which.
 """
 from __future__ import annotations
 
@@ -15,7 +17,8 @@ from typing import Iterator
 
 import numpy as np
 
-from urbansg.sources.base import DatasetError, Frame
+from urbansg.sources import rosbag_camera as cam
+from urbansg.sources.base import CameraFrame, DatasetError, Frame
 
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 _NUMPY = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}  # sensor_msgs/PointField types
@@ -45,7 +48,8 @@ def cloud_points(msg) -> np.ndarray:
 
 
 class BagScans:
-    def __init__(self, path: str | Path, topic: str | None = None, agent_id: str | None = None):
+    def __init__(self, path: str | Path, topic: str | None = None, agent_id: str | None = None,
+                 image: str | None = None, camera_info: str | None = None):
         self.path = Path(path)
         self.name = f"bag:{self.path.name}"
         self.agent_id = agent_id or f"bag_{self.path.stem}"
@@ -60,6 +64,29 @@ class BagScans:
             raise DatasetError(f"{self.name}: no PointCloud2 topic {self.topic!r} (PointCloud2 topics: "
                                f"{', '.join(clouds) or 'none'})")
         self._count = counts[self.topic]
+        self.image_topic = image
+        self._camera = self._camera_model(image, camera_info) if image else None  # (intrinsics, frame, tf messages)
+        self._T_lidar_camera: np.ndarray | None = None
+
+    def _camera_model(self, image: str, camera_info: str) -> tuple:
+        topics = self._topics()
+        for wanted, kind in ((image, cam.IMAGE), (camera_info, cam.CAMERA_INFO)):
+            if topics.get(wanted) != kind:
+                found = ", ".join(t for t, k in sorted(topics.items()) if k == kind) or "none"
+                raise DatasetError(f"{self.name}: no {kind.rsplit('/', 1)[1]} topic {wanted!r} ({kind} topics: {found})")
+        info = next((m for _, m in self._messages([camera_info])), None)
+        if info is None:
+            raise DatasetError(f"{self.name}: no message on {camera_info!r}")
+        tf = [m for _, m in self._messages([cam.TF_STATIC])] if topics.get(cam.TF_STATIC) == cam.TF_MESSAGE else []
+        return cam.intrinsics_of(info), info.header.frame_id, tf
+
+    def _topics(self) -> dict[str, str]:
+        if self._mcap:
+            with self._mcap_reader() as reader:
+                summary = reader.get_summary()
+                return {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
+        with self._reader() as reader:
+            return {c.topic: c.msgtype for c in reader.connections}
 
     def _bag_counts(self) -> dict[str, int]:
         with self._reader() as reader:
@@ -107,22 +134,40 @@ class BagScans:
     def __len__(self) -> int:
         return self._count
 
-    def _messages(self):
+    def _messages(self, topics: list[str]):
+        """(topic, message) of ``topics`` in log-time order."""
         if self._mcap:
             with self._mcap_reader() as reader:
-                for *_, decoded in reader.iter_decoded_messages(topics=[self.topic]):
-                    yield decoded
+                for _, channel, _, decoded in reader.iter_decoded_messages(topics=topics):
+                    yield channel.topic, decoded
             return
         with self._reader() as reader:
-            connections = [c for c in reader.connections if c.topic == self.topic]
+            connections = [c for c in reader.connections if c.topic in topics]
             for connection, _, raw in reader.messages(connections=connections):
-                yield reader.deserialize(raw, connection.msgtype)
+                yield connection.topic, reader.deserialize(raw, connection.msgtype)
+
+    def _paired(self):
+        """(cloud, image message or None) in order."""
+        if self._camera is None:
+            for _, msg in self._messages([self.topic]):
+                yield msg, None
+            return
+        pairs = cam.NearestImage()
+        for topic, msg in self._messages([self.topic, self.image_topic]):
+            yield from (pairs.add_cloud(msg) if topic == self.topic else pairs.add_image(msg))
+        yield from pairs.finish()
+
+    def _camera_frame(self, cloud, image) -> CameraFrame:
+        intrinsics, camera_frame_id, tf = self._camera
+        if self._T_lidar_camera is None:
+            self._T_lidar_camera = cam.static_transform(tf, cloud.header.frame_id, camera_frame_id)
+        return CameraFrame(self.image_topic, intrinsics, self._T_lidar_camera, cam.image_rgb(image))
 
     def __iter__(self) -> Iterator[Frame]:
-        for index, msg in enumerate(self._messages()):
+        for index, (msg, image) in enumerate(self._paired()):
             try:
                 points = cloud_points(msg)
+                cameras = (self._camera_frame(msg, image),) if image is not None else ()
             except DatasetError as exc:
                 raise DatasetError(f"{self.name} {self.topic} message {index}: {exc}") from None
-            stamp = msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
-            yield Frame(self.agent_id, index, float(stamp), points, None, (), None, None)
+            yield Frame(self.agent_id, index, float(cam.stamp_of(msg)), points, None, cameras, None, None)

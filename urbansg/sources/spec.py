@@ -6,6 +6,8 @@
   robotcar:PATH                                   Oxford Radar RobotCar session folder
   folder:PATH                                     a folder of .bin / .pcd / .ply scans (+ timestamps.txt)
   bag:PATH?topic=/points                          sensor_msgs/PointCloud2 of a ROS 1 .bag or a ROS 2 bag folder
+  bag:PATH?topic=/points&image=/cam/image&camera_info=/cam/info   ... with a camera (sensor_msgs/Image, CameraInfo,
+                                                  the lidar -> camera transform from /tf_static)
 
 Sim query keys (and keyword options, which win): seed, agents, frames, cameras, width, height, hfov,
 speed, corner_accel, stagger, blocks, nthreads, mask_stride, routes, rolling (1: the LiDAR sweep rolls with the
@@ -40,7 +42,7 @@ def parse_spec(spec: str) -> DatasetSpec:
             options[key] = int(value)
         elif key in _FLOAT_KEYS:
             options[key] = float(value)
-        elif key in ("routes", "topic"):
+        elif key in ("routes", "topic", "image", "camera_info"):
             options[key] = value
         elif key == "trajectory":
             options.setdefault("trajectories", []).append(value)
@@ -48,16 +50,18 @@ def parse_spec(spec: str) -> DatasetSpec:
             raise DatasetError(f"dataset spec {spec!r}: unknown option {key!r}")
     scheme, _, rest = body.partition(":")
     if scheme == "sim":
-        if "topic" in options:
-            raise DatasetError(f"dataset spec {spec!r}: topic is a bag: option")
+        if {"topic", "image", "camera_info"} & set(options):
+            raise DatasetError(f"dataset spec {spec!r}: topic, image and camera_info are bag: options")
         sub, _, path = rest.partition(":")
         if sub == "procedural":
             return DatasetSpec("sim-procedural", None, options)
         if sub == "osm" and path:
             return DatasetSpec("sim-osm", path, options)
     elif scheme == "bag" and rest:
-        if set(options) - {"topic"}:
-            raise DatasetError(f"dataset spec {spec!r}: bag takes only ?topic=")
+        if set(options) - {"topic", "image", "camera_info"}:
+            raise DatasetError(f"dataset spec {spec!r}: bag takes only ?topic=, &image= and &camera_info=")
+        if ("image" in options) != ("camera_info" in options):
+            raise DatasetError(f"dataset spec {spec!r}: a camera needs both image= and camera_info= topics")
         return DatasetSpec("bag", rest, options)
     elif scheme in ("kitti", "robotcar", "folder") and rest:
         if options:
@@ -123,7 +127,8 @@ def open_agents(spec: str, **opts) -> tuple[FrameSource, ...]:
     if parsed.kind == "bag":
         from urbansg.sources.rosbag import BagScans
 
-        return (BagScans(parsed.path, parsed.options.get("topic")),)
+        o = parsed.options
+        return (BagScans(parsed.path, o.get("topic"), image=o.get("image"), camera_info=o.get("camera_info")),)
     if parsed.kind == "folder":
         from urbansg.sources.folder import ScanFolder
 

@@ -63,3 +63,46 @@ def test_bad_bags_are_one_line(tmp_path, damage, message):
                            "--no-progress", "--dataset", spec], capture_output=True, text=True, timeout=120)
     assert done.returncode != 0 and "Traceback" not in done.stderr and message in done.stderr
     assert len(done.stderr.strip().splitlines()) == 1
+
+
+def _camera_bag(tmp_path, ros1=False, tf=True, image_offsets=(0.004, 0.2)):
+    """Two clouds; images 4 ms after the first and 200 ms after the second (too far: no camera for it)."""
+    from scipy.spatial.transform import Rotation
+
+    from helpers import write_camera_bag
+
+    scans, stamps = _scans(2)
+    rng = np.random.default_rng(8)
+    images = [rng.integers(0, 255, (12, 16, 3), dtype=np.uint8) for _ in stamps]
+    K = np.array([[20.0, 0, 8.0], [0, 21.0, 6.0], [0, 0, 1]])
+    T_lidar_base, T_base_camera = np.eye(4), np.eye(4)
+    T_lidar_base[:3, :3] = Rotation.from_euler("z", 10, degrees=True).as_matrix()
+    T_lidar_base[:3, 3] = (0.5, 0.0, -1.2)
+    T_base_camera[:3, :3] = Rotation.from_euler("xyz", (-90, 0, -90), degrees=True).as_matrix()  # optical frame
+    T_base_camera[:3, 3] = (1.0, 0.1, 1.5)
+    chain = [("base", "lidar", np.linalg.inv(T_lidar_base)), ("base", "camera", T_base_camera)] if tf else []
+    path = write_camera_bag(tmp_path / ("drive.bag" if ros1 else "drive"), scans, stamps, images,
+                            [s + d for s, d in zip(stamps, image_offsets)], K=K, tf_chain=chain, ros1=ros1)
+    return path, images, K, T_lidar_base @ T_base_camera
+
+
+@pytest.mark.parametrize("ros1", [False, True])
+def test_a_camera_comes_with_the_cloud_nearest_in_time(tmp_path, ros1):
+    path, images, K, T_lidar_camera = _camera_bag(tmp_path, ros1)
+    frames = list(open_dataset(f"bag:{path}?topic=/points&image=/cam/image&camera_info=/cam/info"))
+    assert len(frames) == 2 and len(frames[0].cameras) == 1 and frames[1].cameras == ()  # 200 ms off: no view
+    camera = frames[0].cameras[0]
+    np.testing.assert_array_equal(camera.image, images[0][:, :, ::-1])  # written bgr8, read as RGB
+    i = camera.intrinsics
+    assert (i.fx, i.fy, i.cx, i.cy, i.width, i.height) == (20.0, 21.0, 8.0, 6.0, 16, 12)
+    np.testing.assert_allclose(camera.T_lidar_camera, T_lidar_camera, atol=1e-9)  # two tf hops, one inverted
+
+
+def test_a_camera_without_its_transform_or_topic_is_one_line(tmp_path):
+    path, *_ = _camera_bag(tmp_path, tf=False)
+    with pytest.raises(DatasetError, match="no transform from 'lidar' to 'camera' in /tf_static"):
+        list(open_dataset(f"bag:{path}?topic=/points&image=/cam/image&camera_info=/cam/info"))
+    with pytest.raises(DatasetError, match="no CameraInfo topic '/cam/other'"):
+        open_dataset(f"bag:{path}?topic=/points&image=/cam/image&camera_info=/cam/other")
+    with pytest.raises(DatasetError, match="needs both image= and camera_info="):
+        open_dataset(f"bag:{path}?topic=/points&image=/cam/image")
