@@ -12,8 +12,9 @@ The alternative measured in the same run is the naive plan a user would write on
 no index, no zone-map pruning). The floor measured in the same run is the same radius (and as-of radius) query
 issued directly as one index probe on the driver's own connection, no SQLAlchemy and no query layer (PostgreSQL:
 ``&&`` on the GiST-indexed point, then the exact distance; DuckDB: the box on the Hilbert-clustered table, pruned by
-its zone maps, then the exact distance), selecting the same columns; ``*_vs_probe`` is the query layer's p50 over
-the probe's (target <= 2x). k-nearest has no floor here yet.
+its zone maps, then the exact distance), selecting the same columns, and the 10 nearest nodes ordered by distance
+(``<->`` on the GiST index; DuckDB: a top-k over the table); ``*_vs_probe`` is the query layer's p50 over the
+probe's (target <= 2x).
 
     .venv/bin/python -m bench.query [--versions 1000000] [--queries 200] [--backends duckdb,postgresql]
 """
@@ -201,6 +202,22 @@ def direct_probe(store, raw, cx: float, cy: float, revision: int | None = None, 
         sql = (f"SELECT v.node_id, v.version, v.valid_from, v.valid_to, v.label, v.x, v.y, v.z, v.attributes "
                f"FROM graph_node_versions v WHERE {box} AND {exact} AND v.valid_from <= {revision} "
                f"AND (v.valid_to IS NULL OR v.valid_to > {revision})")
+    return _fetch(raw, sql)
+
+
+def direct_nearest(store, raw, cx: float, cy: float, k: int = 10) -> list:
+    """The k nearest current nodes as one statement on the driver connection ``raw`` (PostgreSQL: ``<->`` on the
+    GiST-indexed point, an index-ordered scan; DuckDB: ordered by squared distance, a top-k over the table)."""
+    from graph_store.current_nodes import COLUMNS
+
+    cx, cy = float(cx), float(cy)
+    order = (f"ST_Point(v.x, v.y) <-> ST_Point({cx!r}, {cy!r})" if store.dialect == "postgresql"
+             else f"(v.x - {cx!r}) * (v.x - {cx!r}) + (v.y - {cy!r}) * (v.y - {cy!r})")
+    return _fetch(raw, f"SELECT {', '.join('v.' + c for c in COLUMNS)} FROM graph_current_nodes v "
+                       f"ORDER BY {order} LIMIT {int(k)}")  # no tie-break: the bare index walk
+
+
+def _fetch(raw, sql: str) -> list:
     cursor = raw.cursor()  # on DuckDB duckdb_engine's thin wrapper over the duckdb cursor
     try:
         cursor.execute(sql)
@@ -221,6 +238,7 @@ def measure(store, n_queries: int, n_nodes: int, alternative: bool = True) -> di
                                                                        min_score=0.6)), [(c,) for c in centres]),
         "as_of_radius_50m": timed(lambda c: find_nodes(store, NodeQuery(near=c, radius=50, revision=mid)),
                                   [(c,) for c in centres]),
+        "nearest_10": timed(lambda c: find_nodes(store, NodeQuery(near=c, k=10)), [(c,) for c in centres]),
         "node_history": timed(lambda n: node_history(store, n),
                               [(int(n),) for n in rng.integers(1, n_nodes + 1, n_queries)]),
     }
@@ -228,13 +246,16 @@ def measure(store, n_queries: int, n_nodes: int, alternative: bool = True) -> di
     try:
         figures["probe_radius_50m"] = timed(lambda c: direct_probe(store, raw, *c), [(c,) for c in centres])
         figures["probe_as_of_radius_50m"] = timed(lambda c: direct_probe(store, raw, *c, mid), [(c,) for c in centres])
+        figures["probe_nearest_10"] = timed(lambda c: direct_nearest(store, raw, *c), [(c,) for c in centres])
+        got = [m.node.node_id for m in find_nodes(store, NodeQuery(near=centres[0], k=10)).matches]
+        assert sorted(got) == sorted(r[0] for r in direct_nearest(store, raw, *centres[0])), "k nearest disagree"
         got = sorted(m.node.node_id for m in find_nodes(store, NodeQuery(near=centres[0], radius=50)).matches)
         assert got == sorted(r[0] for r in direct_probe(store, raw, *centres[0])), "query layer and probe disagree"
         got = sorted(m.node.node_id for m in find_nodes(store, NodeQuery(near=centres[0], radius=50, revision=mid)).matches)
         assert got == sorted(r[0] for r in direct_probe(store, raw, *centres[0], mid)), "as-of: layer and probe disagree"
     finally:
         raw.close()
-    for key in ("radius_50m", "as_of_radius_50m"):
+    for key in ("radius_50m", "as_of_radius_50m", "nearest_10"):
         figures[f"{key}_vs_probe"] = figures[key]["p50_ms"] / figures[f"probe_{key}"]["p50_ms"]
         figures[f"{key}_cpu_vs_probe"] = figures[key]["cpu_p50_ms"] / max(figures[f"probe_{key}"]["cpu_p50_ms"], 1e-6)
     if alternative:
@@ -285,8 +306,8 @@ def report(r: dict) -> str:
              f"rebuild of graph_current_nodes {r['rebuild_current_s']:.1f} s, last pass through the revision writer "
              f"{r['writer_pass_s']:.1f} s, compaction of {r['compacted_rows']:,} rows {r['compact_s']:.1f} s); "
              f"{r['results_per_radius_query']} nodes in a 50 m radius"]
-    for key in ("radius_50m", "radius_50m_text", "as_of_radius_50m", "node_history", "probe_radius_50m",
-                "probe_as_of_radius_50m", "naive_view_radius_50m",
+    for key in ("radius_50m", "radius_50m_text", "as_of_radius_50m", "nearest_10", "node_history", "probe_radius_50m",
+                "probe_as_of_radius_50m", "probe_nearest_10", "naive_view_radius_50m",
                 "naive_view_as_of_radius_50m", "radius_50m_before_compaction"):
         if key in r:
             lines.append(f"  {key:32s} p50 {r[key]['p50_ms']:8.2f} ms   p99 {r[key]['p99_ms']:8.2f} ms   "
@@ -295,7 +316,7 @@ def report(r: dict) -> str:
     for key in ("radius_50m_speedup_vs_naive", "as_of_radius_50m_speedup_vs_naive"):
         if key in r:
             lines.append(f"  {key:32s} x{r[key]:.1f}")
-    for key in ("radius_50m", "as_of_radius_50m"):
+    for key in ("radius_50m", "as_of_radius_50m", "nearest_10"):
         if f"{key}_vs_probe" in r:
             lines.append(f"  {key + ' vs direct probe':32s} wall x{r[key + '_vs_probe']:.2f}, "
                          f"cpu x{r[key + '_cpu_vs_probe']:.2f} (target <= 2x)")

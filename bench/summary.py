@@ -48,7 +48,8 @@ def ingest_rows(fig: list) -> list[tuple]:
 def query_rows(fig: dict) -> list[tuple]:
     rows = []
     for backend, r in fig.items():
-        for key, what in (("radius_50m", "radius 50 m"), ("as_of_radius_50m", "as-of radius 50 m")):
+        for key, what in (("radius_50m", "radius 50 m"), ("as_of_radius_50m", "as-of radius 50 m"),
+                          ("nearest_10", "10 nearest")):
             if f"{key}_vs_probe" not in r:
                 continue
             rows.append((f"query {backend} {what} ({r['versions']:,} versions), query layer vs one direct index probe",

@@ -141,10 +141,9 @@ def search_nodes(conn: sa.Connection, search: NodeSearch) -> SearchResult:
     params: dict = {}
     where, distance = _where(search, conn.dialect.name, params)
     order = "v.node_id"
+    nearest_pg = search.k is not None and search.center is not None and conn.dialect.name == "postgresql"
     if search.k is not None and search.center is not None:
-        # PostGIS answers <-> from the GiST index (k nearest without visiting every row)
-        order = ("ST_Point(v.x, v.y) <-> ST_Point(:cx, :cy)" if conn.dialect.name == "postgresql"
-                 else "power(v.x - :cx, 2) + power(v.y - :cy, 2)") + ", v.node_id"
+        order = ("power(v.x - :cx, 2) + power(v.y - :cy, 2)" if not nearest_pg else distance) + ", v.node_id"
     elif distance is not None:
         order = f"{distance}, v.node_id"
     limit = min(search.limit, search.k) if search.k is not None else search.limit
@@ -166,6 +165,8 @@ def search_nodes(conn: sa.Connection, search: NodeSearch) -> SearchResult:
             rows = None
     if rows is None:
         params["lim"] = limit
+        if nearest_pg:
+            base = _nearest_on_gist(search, base, where_sql)
         rows = conn.execute(_text(f"{base} ORDER BY {order} LIMIT :lim"), params).all()
     if search.revision is None:
         return SearchResult(rows[0][_ANSWERED_AT] if rows else None, [_node_row(r, None) for r in rows])
@@ -176,6 +177,17 @@ def search_nodes(conn: sa.Connection, search: NodeSearch) -> SearchResult:
 
 
 _ANSWERED_AT, _DISTANCE = 21, 22  # positions in the select lists above
+_KNN = "ST_Point(v.x, v.y) <-> ST_Point(:cx, :cy)"
+
+
+def _nearest_on_gist(search: NodeSearch, base: str, where_sql: str) -> str:
+    """PostGIS walks the GiST index in ``<->`` order only when that is the whole ORDER BY: with the node id as a
+    tie-break it sorted every row (30 ms instead of 0.3 at 250k nodes). So the k-th distance comes from an index
+    walk, and the answer is every row within it (ST_DWithin: the index again; ties at that distance included),
+    ordered by distance then node id and cut to k by the caller."""
+    kth = f"SELECT {_KNN} AS d FROM {_from(search)}{where_sql} ORDER BY {_KNN} LIMIT :lim"
+    within = "ST_DWithin(ST_Point(v.x, v.y), ST_Point(:cx, :cy), (SELECT max(d) FROM kth))"
+    return f"WITH kth AS ({kth}) {base}{' AND ' if where_sql else ' WHERE '}{within}"
 
 
 def _node_row(r, revision: int | None, kinds: dict[int, tuple[str, str]] | None = None) -> NodeRow:

@@ -120,3 +120,25 @@ def test_invalid_arguments_name_the_field(store, query, field):
     with pytest.raises(ValidationError) as error:
         find_nodes(store, query)
     assert error.value.field == field
+
+
+def test_k_nearest_breaks_ties_by_node_id(empty_store_url):
+    """Nodes at exactly the same distance: the k nearest are the ones with the smallest ids, in id order (on
+    PostgreSQL the k-th distance comes from a GiST walk and the ties within it are all read back)."""
+    from graph_store import open_store
+    from graph_store.migrate import upgrade_to_head
+
+    upgrade_to_head(empty_store_url)
+    with open_store(empty_store_url) as store:
+        with store.graph_revision("test") as g:
+            ring = [g.create_node("static", "pole", position=p, label="pole")
+                    for p in ((0.0, 10.0, 0.0), (10.0, 0.0, 0.0), (0.0, -10.0, 0.0), (-10.0, 0.0, 0.0))]
+            near = g.create_node("static", "pole", position=(1.0, 0.0, 0.0), label="pole")
+            far = g.create_node("static", "pole", position=(30.0, 0.0, 0.0), label="pole")
+        first = g.revision
+        with store.graph_revision("test") as g:
+            g.retransform_node(far, position=(31.0, 0.0, 0.0))
+        for revision in (None, first):  # current, and as of the first revision (graph_node_versions)
+            got = find_nodes(store, NodeQuery(near=(0.0, 0.0), k=3, revision=revision))
+            assert ids(got) == [near, *sorted(ring)[:2]]
+            assert [m.distance for m in got.matches] == [1.0, 10.0, 10.0]
