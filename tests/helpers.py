@@ -217,19 +217,15 @@ def write_camera_bag(path, scans, stamps, images, image_stamps, *, K, tf_chain, 
     if ros1:
         from rosbags.rosbag1 import Writer
 
-        with Writer(path) as writer:
-            conns = {}
-            for topic, msgtype, stamp, msg in messages:
-                if topic not in conns:
-                    conns[topic] = writer.add_connection(topic, msgtype, typestore=typestore)
-                writer.write(conns[topic], int(stamp * 1e9), typestore.serialize_ros1(msg, msgtype))
-        return path
-    from rosbags.rosbag2 import Writer
+        writer, serialize = Writer(path), typestore.serialize_ros1
+    else:
+        from rosbags.rosbag2 import Writer
 
-    with Writer(path, version=9) as writer:
+        writer, serialize = Writer(path, version=9), typestore.serialize_cdr
+    with writer:
         conns = {}
         for topic, msgtype, stamp, msg in messages:
             if topic not in conns:
                 conns[topic] = writer.add_connection(topic, msgtype, typestore=typestore)
-            writer.write(conns[topic], int(stamp * 1e9), typestore.serialize_cdr(msg, msgtype))
+            writer.write(conns[topic], int(stamp * 1e9), serialize(msg, msgtype))
     return path
