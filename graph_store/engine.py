@@ -72,8 +72,8 @@ PING_AFTER_IDLE_S = 1.0  # a pooled PostgreSQL connection idle longer than this 
 
 
 def _ping_when_idle(engine: sa.Engine, idle_s: float) -> None:
-    """SQLAlchemy's ``pool_pre_ping`` costs a round trip on every checkout: as much as a whole 50 m radius query
-    (about 0.4 ms). A connection that was in use within the last ``idle_s`` is trusted; an older one is pinged, and
+    """SQLAlchemy's ``pool_pre_ping`` costs a round trip on every checkout, as much as a whole radius query
+    (docs/BENCHMARKS.md, "Peers and floors"). A connection that was in use within the last ``idle_s`` is trusted; an older one is pinged, and
     one that fails is replaced before the caller sees it (``DisconnectionError``: the pool retries the checkout), as
     after a database restart or a terminated backend."""
     @sa.event.listens_for(engine, "checkin")

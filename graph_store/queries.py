@@ -182,7 +182,7 @@ _KNN = "ST_Point(v.x, v.y) <-> ST_Point(:cx, :cy)"
 
 def _nearest_on_gist(search: NodeSearch, base: str, where_sql: str) -> str:
     """PostGIS walks the GiST index in ``<->`` order only when that is the whole ORDER BY: with the node id as a
-    tie-break it sorted every row (30 ms instead of 0.3 at 250k nodes). So the k-th distance comes from an index
+    tie-break it sorts every row (docs/BENCHMARKS.md, "Peers and floors"). So the k-th distance comes from an index
     walk, and the answer is every row within it (ST_DWithin: the index again; ties at that distance included),
     ordered by distance then node id and cut to k by the caller."""
     kth = f"SELECT {_KNN} AS d FROM {_from(search)}{where_sql} ORDER BY {_KNN} LIMIT :lim"

@@ -170,8 +170,3 @@ def link_track(track: Track, roads: RoadGraph, params: TrackParams = TrackParams
     streets = [(float(point_polyline_distance(pts, r.polyline).mean()), road_id) for road_id, r in roads.roads.items()]
     return choose_link(track, junctions, streets, params)
 
-
-def link_tracks(tracks: TrackSet, roads: RoadGraph, params: TrackParams = TrackParams()) -> tuple[TrackLink, ...]:
-    """The link of every track that has one within ``link_max_distance_m``."""
-    links = (link_track(t, roads, params) for t in tracks.tracks)
-    return tuple(link for link in links if link is not None)

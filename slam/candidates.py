@@ -32,7 +32,7 @@ class ScanContextIndex:
             import faiss
 
             # one query vector at a time gains nothing from OpenMP; its spinning threads fought GTSAM's TBB workers
-            # for the two cores (a 20k-keyframe search went from 0.2 to 16 ms at p95: docs/BENCHMARKS.md, SLAM)
+            # for the two cores (docs/BENCHMARKS.md, "Peers and floors")
             faiss.omp_set_num_threads(1)
             self._faiss = faiss.IndexFlatL2(params.rings)
         elif backend != "brute":

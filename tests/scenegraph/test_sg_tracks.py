@@ -4,7 +4,13 @@ from __future__ import annotations
 import numpy as np
 
 from scenegraph.roads import build_road_graph
-from scenegraph.tracks import MOVING, PARKED, DynamicObservation, build_tracks, link_tracks, motion_extent
+from scenegraph.track_links import link_many
+from scenegraph.tracks import MOVING, PARKED, DynamicObservation, build_tracks, motion_extent
+
+
+def link_tracks(tracks, roads):
+    """The links of the tracks that have one (the builder's bulk linking)."""
+    return [link for link in link_many(list(tracks.tracks), roads) if link is not None]
 
 
 def observations(xy, agent="a", camera="front", instance=5, label="car", t0=0.0):
