@@ -60,6 +60,11 @@ def _envelope(dialect: str, name: str, box: tuple[float, float, float, float], p
     return f"v.x BETWEEN :{name}x0 AND :{name}x1 AND v.y BETWEEN :{name}y0 AND :{name}y1"
 
 
+# squares as products: the same IEEE value as power(d, 2), cheaper per row in DuckDB, where the k nearest are a
+# top-k over every current node (docs/BENCHMARKS.md, "Peers and floors")
+_SQUARED_DISTANCE = "(v.x - :cx) * (v.x - :cx) + (v.y - :cy) * (v.y - :cy)"
+
+
 def _where(search: NodeSearch, dialect: str, params: dict) -> tuple[list[str], str | None]:
     """SQL conditions on ``v`` and the distance expression (None when there is no reference point or shape).
     ``v`` is graph_current_nodes for current searches (revision None), else graph_node_versions."""
@@ -87,11 +92,11 @@ def _where(search: NodeSearch, dialect: str, params: dict) -> tuple[list[str], s
     if search.center is not None:
         cx, cy = search.center
         params.update(cx=cx, cy=cy)
-        distance = "sqrt(power(v.x - :cx, 2) + power(v.y - :cy, 2))"
+        distance = f"sqrt({_SQUARED_DISTANCE})"
         if search.radius is not None:
             r = search.radius
             where.append(_envelope(dialect, "r", (cx - r, cy - r, cx + r, cy + r), params))
-            where.append("power(v.x - :cx, 2) + power(v.y - :cy, 2) <= :r2")
+            where.append(f"{_SQUARED_DISTANCE} <= :r2")
             params["r2"] = r * r
     if search.segment is not None:
         (ax, ay), (bx, by) = search.segment
@@ -110,11 +115,13 @@ def _from(search: NodeSearch) -> str:
 
 
 _BOX = ", ".join(f"v.{n}" for n in BOX_FIELDS)
-# current rows: layer and kind are in the table; the graph revision comes with the rows (one statement, one
-# snapshot); NULL AS valid_to: every row is current
+# current rows: layer and kind are in the table; NULL AS valid_to: every row is current. The graph revision comes
+# with the rows: the one-row revision is LEFT JOINed with the matching nodes (_CURRENT_FROM), so the statement
+# answers it even when no node matches (one statement, one snapshot, also in autocommit)
 _CURRENT_SELECT = ("SELECT v.node_id, v.version, v.valid_from, NULL AS valid_to, v.layer, v.kind, v.label, v.x, v.y, "
-                   f"v.z, {_BOX}, v.attributes, "
-                   f"({CURRENT_REVISION_SQL}) AS answered_at")
+                   f"v.z, {_BOX}, v.attributes, r.answered_at")
+_CURRENT_FROM = (f"({CURRENT_REVISION_SQL.replace(' FROM ', ' AS answered_at FROM ', 1)}) r "
+                 "LEFT JOIN graph_current_nodes v ON ")
 _AS_OF_SELECT = ("SELECT v.node_id, v.version, v.valid_from, v.valid_to, NULL AS layer, NULL AS kind, v.label, v.x, "
                  f"v.y, v.z, {_BOX}, v.attributes, NULL AS answered_at")
 # PostgreSQL: layer and kind joined in by primary key in the same statement (one round trip instead of two)
@@ -141,13 +148,13 @@ def _execute(conn: sa.Connection, sql: str, params: dict) -> list:
 
 @dataclass(frozen=True)
 class SearchResult:
-    revision: int | None  # the graph revision a current search saw (None for as-of searches, or no rows)
+    revision: int | None  # the graph revision a current search saw, rows or none (None for as-of searches)
     rows: list[NodeRow]
 
 
 def search_nodes(conn: sa.Connection, search: NodeSearch) -> SearchResult:
     """The matching nodes in ONE statement for current searches (graph_current_nodes carries layer and kind, and
-    the current graph revision is read in the same statement); as-of searches read graph_node_versions, joined
+    the current graph revision is read in the same statement, also when nothing matches); as-of searches read graph_node_versions, joined
     with graph_nodes on PostgreSQL, and on DuckDB followed by a primary-key lookup of the result nodes' layers
     and kinds (cheaper there than the join)."""
     params: dict = {}
@@ -155,7 +162,7 @@ def search_nodes(conn: sa.Connection, search: NodeSearch) -> SearchResult:
     order = "v.node_id"
     nearest_pg = search.k is not None and search.center is not None and conn.dialect.name == "postgresql"
     if search.k is not None and search.center is not None:
-        order = ("power(v.x - :cx, 2) + power(v.y - :cy, 2)" if not nearest_pg else distance) + ", v.node_id"
+        order = (_SQUARED_DISTANCE if not nearest_pg else distance) + ", v.node_id"
     elif distance is not None:
         order = f"{distance}, v.node_id"
     limit = min(search.limit, search.k) if search.k is not None else search.limit
@@ -163,7 +170,15 @@ def search_nodes(conn: sa.Connection, search: NodeSearch) -> SearchResult:
     select = _CURRENT_SELECT if search.revision is None else _AS_OF_SELECT_JOINED if joined else _AS_OF_SELECT
     dist_col = f", {distance} AS query_distance" if distance else ", NULL AS query_distance"
     where_sql = f" WHERE {' AND '.join(where)}" if where else ""
-    base = f"{select}{dist_col} FROM {_from(search)}{_NODES_JOIN if joined else ''}{where_sql}"
+    prefix = ""
+    if nearest_pg:
+        prefix, within = _nearest_on_gist(search, where_sql)
+        where = [*where, within]
+        where_sql = f" WHERE {' AND '.join(where)}"
+    if search.revision is None:
+        base = f"{prefix}{select}{dist_col} FROM {_CURRENT_FROM}{' AND '.join(where) or 'TRUE'}"
+    else:
+        base = f"{prefix}{select}{dist_col} FROM {_from(search)}{_NODES_JOIN if joined else ''}{where_sql}"
     rows = None
     if search.k is None:
         # Filters select few rows: fetch up to limit + 1 unordered and sort them here, by the same keys
@@ -177,11 +192,9 @@ def search_nodes(conn: sa.Connection, search: NodeSearch) -> SearchResult:
             rows = None
     if rows is None:
         params["lim"] = limit
-        if nearest_pg:
-            base = _nearest_on_gist(search, base, where_sql)
         rows = _execute(conn, f"{base} ORDER BY {order} LIMIT :lim", params)
-    if search.revision is None:
-        return SearchResult(rows[0][_ANSWERED_AT] if rows else None, [_node_row(r, None) for r in rows])
+    if search.revision is None:  # no node matched: the one row is the revision alone (node_id NULL)
+        return SearchResult(rows[0][_ANSWERED_AT], [_node_row(r, None) for r in rows if r[0] is not None])
     if joined:
         return SearchResult(None, [_node_row(r, search.revision) for r in rows])
     kinds = _layers_and_kinds(conn, [r[0] for r in rows])
@@ -192,14 +205,15 @@ _ANSWERED_AT, _DISTANCE = 21, 22  # positions in the select lists above
 _KNN = "ST_Point(v.x, v.y) <-> ST_Point(:cx, :cy)"
 
 
-def _nearest_on_gist(search: NodeSearch, base: str, where_sql: str) -> str:
+def _nearest_on_gist(search: NodeSearch, where_sql: str) -> tuple[str, str]:
     """PostGIS walks the GiST index in ``<->`` order only when that is the whole ORDER BY: with the node id as a
     tie-break it sorts every row (docs/BENCHMARKS.md, "Peers and floors"). So the k-th distance comes from an index
     walk, and the answer is every row within it (ST_DWithin: the index again; ties at that distance included),
-    ordered by distance then node id and cut to k by the caller."""
+    ordered by distance then node id and cut to k by the caller. Returns the statement's prefix (the k-th distance
+    as a CTE) and the condition to add."""
     kth = f"SELECT {_KNN} AS d FROM {_from(search)}{where_sql} ORDER BY {_KNN} LIMIT :lim"
-    within = "ST_DWithin(ST_Point(v.x, v.y), ST_Point(:cx, :cy), (SELECT max(d) FROM kth))"
-    return f"WITH kth AS ({kth}) {base}{' AND ' if where_sql else ' WHERE '}{within}"
+    return (f"WITH kth AS ({kth}) ",
+            "ST_DWithin(ST_Point(v.x, v.y), ST_Point(:cx, :cy), (SELECT max(d) FROM kth))")
 
 
 def _node_row(r, revision: int | None, kinds: dict[int, tuple[str, str]] | None = None) -> NodeRow:

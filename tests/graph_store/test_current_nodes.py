@@ -271,3 +271,27 @@ def test_the_idle_ingest_writer_compacts_the_current_table(duckdb_url):
             writer.stop()
         assert store.current_nodes_tail() == (0, 2500)
         assert find_nodes(store, NodeQuery(near=(250, 250), radius=60)) == before
+
+
+def test_a_current_search_reads_its_revision_in_the_same_statement_with_or_without_matches(store):
+    """The graph revision of a current answer comes from the search's own statement even when no node matches
+    (one snapshot: no second read that could see a later revision than the rows)."""
+    from graph_store import queries as store_queries
+
+    def search(**filters):
+        with store.read() as conn:
+            return store_queries.search_nodes(conn, store_queries.NodeSearch(**filters))
+
+    assert search(center=(0.0, 0.0), k=3) == store_queries.SearchResult(0, [])  # nothing written yet
+    with store.graph_revision("observation", "two trees") as g:
+        a = g.create_node("static", "tree", position=(10.0, 0.0, 0.0), label="tree")
+        b = g.create_node("static", "tree", position=(0.0, 20.0, 0.0), label="tree")
+    newest = store.current_graph_revision()
+    for filters in ({"center": (500.0, 500.0), "radius": 5.0}, {"box": (100.0, 100.0, 200.0, 200.0)},
+                    {"center": (0.0, 0.0), "radius": 50.0, "labels": ()}, {"layer": "road"},
+                    {"center": (0.0, 0.0), "k": 5, "label": "car"}):
+        assert search(**filters) == store_queries.SearchResult(newest, []), filters
+    found = search(center=(0.0, 0.0), radius=50.0)
+    assert found.revision == newest and [(r.node.node_id, r.distance) for r in found.rows] == [(a, 10.0), (b, 20.0)]
+    nearest = search(center=(0.0, 0.0), k=1)
+    assert nearest.revision == newest and [r.node.node_id for r in nearest.rows] == [a]
