@@ -135,15 +135,34 @@ _PARAMSTYLE = {"duckdb": "${}", "postgresql": "%({})s"}
 @lru_cache(maxsize=256)
 def _driver_sql(dialect: str, sql: str) -> str:
     """``sql`` with its :name parameters in the driver's own style, converted once per query shape: the search runs
-    through ``exec_driver_sql``, since SQLAlchemy compiles a text() statement again on every call (duckdb_engine has
-    no statement cache; docs/BENCHMARKS.md, "Peers and floors")."""
+    on the driver's cursor (_execute), since SQLAlchemy compiles a text() statement again on every call
+    (duckdb_engine has no statement cache; docs/BENCHMARKS.md, "Peers and floors")."""
     if "%" in sql or "::" in sql:
         raise ValueError("search SQL must not contain '%' or '::' (driver parameter styles)")
     return re.sub(r":(\w+)", lambda m: _PARAMSTYLE[dialect].format(m.group(1)), sql)
 
 
 def _execute(conn: sa.Connection, sql: str, params: dict) -> list:
-    return conn.exec_driver_sql(_driver_sql(conn.dialect.name, sql), params).all()
+    """The rows of ``sql`` as the driver's tuples, run on the driver cursor of ``conn``'s own connection, inside
+    whatever transaction ``conn`` has open (none on DuckDB until a statement through SQLAlchemy begins one: a
+    single statement is then its own snapshot, and no BEGIN / ROLLBACK pair is paid for it). SQLAlchemy's
+    execution context and result objects cost as much as a third of a DuckDB radius query's time beyond the
+    database's own (docs/BENCHMARKS.md, "Peers and floors"). Driver errors surface as SQLAlchemy's wrapped ones,
+    as from ``exec_driver_sql``, and a connection the driver reports broken is invalidated (not pooled again)."""
+    statement = _driver_sql(conn.dialect.name, sql)
+    dbapi_connection = conn.connection
+    cursor = dbapi_connection.cursor()
+    try:
+        cursor.execute(statement, params)
+        return cursor.fetchall()
+    except conn.dialect.loaded_dbapi.Error as exc:
+        broken = conn.dialect.is_disconnect(exc, dbapi_connection, cursor)
+        if broken:
+            conn.invalidate(exc)
+        raise sa.exc.DBAPIError.instance(statement, params, exc, conn.dialect.loaded_dbapi.Error,
+                                         connection_invalidated=broken, dialect=conn.dialect) from exc
+    finally:
+        cursor.close()
 
 
 @dataclass(frozen=True)
@@ -228,12 +247,16 @@ def _node_row(r, revision: int | None, kinds: dict[int, tuple[str, str]] | None 
 
 
 def _layers_and_kinds(conn: sa.Connection, node_ids: list[int]) -> dict[int, tuple[str, str]]:
-    """A primary-key lookup of the few result nodes (cheaper on DuckDB than joining graph_nodes in the search)."""
+    """A primary-key lookup of the few result nodes (cheaper on DuckDB than joining graph_nodes in the search).
+    It may run in a later snapshot than the search (see _execute): graph_nodes is only ever inserted into, and
+    every node of an answer as of a revision was written by then, so it reads the same layers and kinds."""
     if not node_ids:
         return {}
-    rows = conn.execute(sa.text("SELECT node_id, layer, kind FROM graph_nodes WHERE node_id IN :ids")
-                        .bindparams(sa.bindparam("ids", expanding=True)), {"ids": sorted(set(node_ids))}).all()
-    return {r.node_id: (r.layer, r.kind) for r in rows}
+    ids = sorted(set(node_ids))
+    names = [f"id{i}" for i in range(len(ids))]
+    rows = _execute(conn, f"SELECT node_id, layer, kind FROM graph_nodes WHERE node_id IN "
+                          f"({', '.join(':' + n for n in names)})", dict(zip(names, ids)))
+    return {node_id: (layer, kind) for node_id, layer, kind in rows}
 
 
 def distinct_labels(conn: sa.Connection, search: NodeSearch) -> list[str]:

@@ -295,3 +295,17 @@ def test_a_current_search_reads_its_revision_in_the_same_statement_with_or_witho
     assert found.revision == newest and [(r.node.node_id, r.distance) for r in found.rows] == [(a, 10.0), (b, 20.0)]
     nearest = search(center=(0.0, 0.0), k=1)
     assert nearest.revision == newest and [r.node.node_id for r in nearest.rows] == [a]
+
+
+def test_a_driver_error_of_the_search_is_sqlalchemys_wrapped_error(store):
+    """The search runs on the driver's cursor; its errors still reach callers as from exec_driver_sql."""
+    import sqlalchemy as sa
+
+    from graph_store import queries as store_queries
+
+    with store.read() as conn:
+        with pytest.raises(sa.exc.DBAPIError) as raised:
+            store_queries._execute(conn, "SELECT no_such_column FROM graph_current_nodes v WHERE v.x > :x", {"x": 1.0})
+        assert raised.value.orig is not None and not raised.value.connection_invalidated
+        assert "no_such_column" in raised.value.statement
+    assert find_nodes(store, NodeQuery(near=(0.0, 0.0), radius=5.0)).matches == ()  # the store still answers

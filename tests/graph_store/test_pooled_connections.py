@@ -60,3 +60,28 @@ def test_a_terminated_connection_is_replaced_before_the_caller_sees_it(counted_s
     time.sleep(0.4)
     assert _read(store) == 0  # the dead pooled connection failed its ping and was replaced
     assert pings
+
+
+def test_a_search_on_a_connection_that_died_in_use_invalidates_it(counted_store, pg_url):
+    """The node search runs on the driver's cursor (graph_store.queries._execute): a backend that dies under it
+    surfaces as SQLAlchemy's wrapped error with the connection invalidated, and the next query gets a new one."""
+    from api.queries import NodeQuery, find_nodes
+    from graph_store import queries as store_queries
+
+    store, _ = counted_store
+    database = pg_url.rsplit("/", 1)[1]
+    with store.read() as conn:
+        pid = conn.exec_driver_sql("SELECT pg_backend_pid()").scalar_one()
+        admin = pg_admin_connection()
+        try:
+            admin.execute("SELECT pg_terminate_backend(%s)", (pid,))
+            deadline = time.monotonic() + 5
+            while admin.execute("SELECT count(*) FROM pg_stat_activity WHERE pid = %s AND datname = %s",
+                                (pid, database)).fetchone()[0] and time.monotonic() < deadline:
+                time.sleep(0.05)
+        finally:
+            admin.close()
+        with pytest.raises(sa.exc.DBAPIError) as raised:
+            store_queries.search_nodes(conn, store_queries.NodeSearch(center=(0.0, 0.0), radius=5.0))
+        assert raised.value.connection_invalidated and conn.invalidated
+    assert find_nodes(store, NodeQuery(near=(0.0, 0.0), radius=5.0)).matches == ()
