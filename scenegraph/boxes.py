@@ -113,6 +113,32 @@ def overlap_volume(a: GroundBox, b: GroundBox) -> float:
     return max(polygon_area(clip_convex(a.corners, b.corners)), 0.0) * dz
 
 
+def footprint_gap(a: GroundBox, b: GroundBox) -> float:
+    """Ground-plane distance between two footprints (0 when they touch or overlap; inf when the z intervals
+    are apart): the nearest vertex of one to an edge of the other, both ways (exact for convex polygons)."""
+    (a0, a1), (b0, b1) = a.z_range(), b.z_range()
+    if min(a1, b1) < max(a0, b0):
+        return math.inf
+    if polygon_area(clip_convex(a.corners, b.corners)) > 0 or _inside(a.corners[0], b.corners) \
+            or _inside(b.corners[0], a.corners):
+        return 0.0
+    return min(min(_segment_distance(p, q[i], q[(i + 1) % 4]) for p in r for i in range(4))
+               for r, q in ((a.corners, b.corners), (b.corners, a.corners)))
+
+
+def _inside(p, poly) -> bool:
+    """``p`` inside or on a convex counter-clockwise polygon."""
+    return all((poly[(i + 1) % len(poly)][0] - poly[i][0]) * (p[1] - poly[i][1])
+               - (poly[(i + 1) % len(poly)][1] - poly[i][1]) * (p[0] - poly[i][0]) >= 0 for i in range(len(poly)))
+
+
+def _segment_distance(p, a, b) -> float:
+    ex, ey = b[0] - a[0], b[1] - a[1]
+    n2 = ex * ex + ey * ey
+    t = 0.0 if n2 == 0 else min(1.0, max(0.0, ((p[0] - a[0]) * ex + (p[1] - a[1]) * ey) / n2))
+    return math.hypot(p[0] - a[0] - t * ex, p[1] - a[1] - t * ey)
+
+
 def overlap_ratio(a: GroundBox, b: GroundBox) -> float:
     """Overlap volume / volume of the smaller box (CURB-OSG's association measure)."""
     smaller = min(a.volume, b.volume)

@@ -5,9 +5,9 @@ only on enough evidence.
 Definition (independent of observation order): the link graph has an edge between two observations of one
 map (``maps``: keyframes whose relative pose is known; keyframes of maps not yet joined are in frames unknown to
 each other, so their observations never link) and the same canonical class when overlap volume / smaller box
-volume >= ``overlap_threshold`` or their ground-plane centres are within the class's ``link_distance_m``, and
-between two classes of one ``confusable`` group when
-the overlap is >= ``cross_class_overlap`` of the smaller box (boxes in the world through their keyframe's
+volume >= ``overlap_threshold``, their ground-plane centres are within the class's ``link_distance_m`` or their
+footprints within its ``link_gap_m``, and between two classes of one ``confusable`` group when the overlap is >=
+``cross_class_overlap`` of the smaller box or the centres are within ``cross_class_distance_m`` (boxes in the world through their keyframe's
 current pose; see ``scenegraph.boxes``). Objects = connected components of that graph (chains are allowed:
 A-B and B-C linked make one object even if A and C do not). Per object: class = score-weighted vote; box =
 box of all members' world points (``box_from_world_points``; without points ``fuse_boxes``, medians);
@@ -30,8 +30,8 @@ from typing import Hashable, Iterable, Mapping
 import numpy as np
 
 from urbansg.core.records import Box3
-from scenegraph.boxes import (GroundBox, box_from_world_points, box_in_world, fuse_boxes, overlap_ratio,
-                              rectangle_heading)
+from scenegraph.boxes import (GroundBox, box_from_world_points, box_in_world, footprint_gap, fuse_boxes,
+                              overlap_ratio, rectangle_heading)
 from urbansg.core.scenegraph_config import FusionParams
 from scenegraph.identity import FusedObject, FusionDiff, resolve_identities
 from urbansg.core.errors import ValidationError
@@ -75,10 +75,12 @@ class FusionState:
         self._geometry_of: dict[frozenset, GroundBox] = {}
         self._accepted = set(params.fused_classes)
         self._reach = {c: params.link_distance(c) for c in self._accepted}
+        self._gap = {c: params.link_gap(c) for c in self._accepted}
         self._group = {c: params.group_of(c) for c in self._accepted}
         self._group_reach: dict[str, float] = defaultdict(float)
         for c in self._accepted:
-            self._group_reach[self._group[c]] = max(self._group_reach[self._group[c]], self._reach[c])
+            g = self._group[c]
+            self._group_reach[g] = max(self._group_reach[g], self._reach[c], self._gap[c])
         self._by_keyframe: dict[Hashable, set] = defaultdict(set)
         self._poses: dict[Hashable, np.ndarray] = {}
         self._map_of: dict[Hashable, Hashable] = {}  # keyframe -> map (absent: the one default map)
@@ -180,8 +182,8 @@ class FusionState:
 
     # -- internals -----------------------------------------------------------------------------
     def _cells_of(self, label: str, g: GroundBox, map_id: Hashable) -> list[tuple]:
-        """Grid cells per map and association group; covering radius + half the group's link distance, so two
-        observations whose centres are within the link distance always share a cell."""
+        """Grid cells per map and association group; covering radius + half the group's longest link distance or
+        gap, so two observations whose centres (or footprints) are within it always share a cell."""
         group = self._group[label]
         cell, r = self.params.grid_cell_m, g.xy_radius() + self._group_reach[group] / 2
         x, y = g.center[0], g.center[1]
@@ -191,19 +193,24 @@ class FusionState:
     def _linked(self, a: StaticObservation, g: GroundBox, b: StaticObservation, h: GroundBox,
                 stats: _Stats) -> bool:
         """The association rule (symmetric, so components do not depend on order): same class: the boxes
-        overlap (>= overlap_threshold of the smaller) or the ground-plane centres are within the class's
-        link distance; different classes of one confusable group: >= cross_class_overlap of the smaller box."""
+        overlap (>= overlap_threshold of the smaller), the ground-plane centres are within the class's link
+        distance, or the footprints are within its link gap (partial views of one object stay linked when a
+        pose revision moves one of them a little); different classes of one confusable group: >=
+        cross_class_overlap of the smaller box, or centres within cross_class_distance_m."""
         if self._group[a.label] != self._group[b.label]:
             return False
         d = math.hypot(h.center[0] - g.center[0], h.center[1] - g.center[1])
         same = a.label == b.label
-        if same and d <= self._reach[a.label]:
+        if d <= (self._reach[a.label] if same else self.params.cross_class_distance_m):
             return True
-        if d > g.xy_radius() + h.xy_radius():
-            return False  # footprints' circumscribed circles are apart: no overlap (exact, and cheap)
+        gap = self._gap[a.label] if same else 0.0
+        if d > g.xy_radius() + h.xy_radius() + gap:
+            return False  # footprints' circumscribed circles are further apart than the gap (exact, and cheap)
         stats.overlap_tests += 1
         ratio = overlap_ratio(g, h)
-        return ratio >= self.params.overlap_threshold if same else ratio >= self.params.cross_class_overlap
+        if not same:
+            return ratio >= self.params.cross_class_overlap
+        return ratio >= self.params.overlap_threshold or (gap > 0 and footprint_gap(g, h) <= gap)
 
     def _place(self, obs_ids: list, stats: _Stats) -> set:
         """World boxes, grid cells and overlap edges of ``obs_ids``; returns them and their new neighbours."""

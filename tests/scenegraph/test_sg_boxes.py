@@ -4,6 +4,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -110,3 +111,21 @@ def test_fuse_boxes_is_order_free_and_treats_quarter_turns_alike():
     assert np.allclose(fused.size, [4.0, 2.0, 1.0])
     assert abs(math.sin(fused.yaw)) < 1e-9
     assert np.allclose(fused.center, [0.1, 0.0, 0.0])
+
+
+@settings(max_examples=300, deadline=None)
+@given(boxes, boxes)
+def test_footprint_gap_is_shapelys_polygon_distance(a, b):
+    """Oracle: shapely's distance between the two footprint polygons (z intervals apart: no gap is defined)."""
+    import shapely
+
+    from scenegraph.boxes import footprint_gap
+
+    (a0, a1), (b0, b1) = a.z_range(), b.z_range()
+    gap = footprint_gap(a, b)
+    if min(a1, b1) < max(a0, b0):
+        assert gap == math.inf
+        return
+    expected = shapely.Polygon(a.corners).distance(shapely.Polygon(b.corners))
+    assert gap == pytest.approx(expected, abs=1e-9)
+    assert footprint_gap(b, a) == pytest.approx(gap, abs=1e-12)

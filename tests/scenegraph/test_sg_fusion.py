@@ -6,6 +6,7 @@ import math
 import networkx as nx
 import numpy as np
 import pytest
+import shapely
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -173,14 +174,17 @@ def test_classes_never_mix_without_a_confusable_group_and_unfused_classes_are_ig
 
 
 # --- incremental against a brute-force oracle ----------------------------------------------------------
-LINK_M = {"tree": 1.0, "traffic sign": 0.5, "traffic light": 0.5, "pole": 0.5}  # the documented defaults, restated
+LINK_M = {"tree": 1.0, "traffic sign": 1.0, "traffic light": 1.0, "pole": 1.5}  # the documented defaults, restated
+GAP_M = {"tree": 0.5}
+CROSS_CLASS_M = 0.5
 CONFUSABLE = {"tree", "traffic sign", "traffic light", "pole"}
 
 
 def _oracle_partition(obs, poses, threshold) -> set[frozenset]:
     """All pairs, boxes moved into the world by hand (yaw-only poses), networkx components. Link rule as
-    documented: same class: overlap >= threshold or centres within the class's link distance; two classes of
-    the confusable group: half of the smaller box shared."""
+    documented: same class: overlap >= threshold, centres within the class's link distance, or footprints
+    (shapely polygons, z intervals overlapping) within its link gap; two classes of the confusable group: half
+    of the smaller box shared, or centres within 0.5 m."""
     world = {}
     for o in obs:
         T = poses[o.keyframe]
@@ -194,9 +198,13 @@ def _oracle_partition(obs, poses, threshold) -> set[frozenset]:
         for b in ids[i + 1:]:
             (la, ga), (lb, gb) = world[a], world[b]
             centre_m = math.dist(ga.center[:2], gb.center[:2])
-            if la == lb and (overlap_ratio(ga, gb) >= threshold or centre_m <= LINK_M.get(la, 0.0)):
+            z_apart = min(ga.z_range()[1], gb.z_range()[1]) < max(ga.z_range()[0], gb.z_range()[0])
+            gap_m = math.inf if z_apart else shapely.Polygon(ga.corners).distance(shapely.Polygon(gb.corners))
+            if la == lb and (overlap_ratio(ga, gb) >= threshold or centre_m <= LINK_M.get(la, 0.0)
+                             or gap_m <= GAP_M.get(la, -1.0)):
                 g.add_edge(a, b)
-            elif la != lb and {la, lb} <= CONFUSABLE and overlap_ratio(ga, gb) >= 0.5:
+            elif la != lb and {la, lb} <= CONFUSABLE and (
+                    overlap_ratio(ga, gb) >= 0.5 or centre_m <= CROSS_CLASS_M):
                 g.add_edge(a, b)
     return {frozenset(c) for c in nx.connected_components(g)}
 

@@ -111,12 +111,56 @@ def test_a_tree_and_a_sign_beside_it_do_not_join():
 def test_thin_partial_views_within_the_class_distance_join_and_farther_ones_do_not():
     sign = (0.1, 0.7, 2.5)
     state = FusionState(FusionParams(min_keyframes=1))
-    # 0.3 m apart across their thin axis: the boxes do not overlap, the centres are within 0.5 m
+    # 0.3 m apart across their thin axis: the boxes do not overlap, the centres are within 1.0 m; 1.2 m is too far
     state.add_observations([StaticObservation(0, "traffic sign", box(5.0, 0, size=sign), "k0"),
                             StaticObservation(1, "traffic sign", box(5.3, 0, size=sign), "k1"),
-                            StaticObservation(2, "traffic sign", box(6.2, 0, size=sign), "k2")],
+                            StaticObservation(2, "traffic sign", box(6.5, 0, size=sign), "k2")],
                            {"k0": pose(), "k1": pose(), "k2": pose()})
     assert {o.members for o in state.objects.values()} == {frozenset({0, 1}), frozenset({2})}
+
+
+def test_two_agents_views_of_one_pole_stay_one_object_across_a_revision_that_moves_one_by_most_of_a_metre():
+    # measured: after a join, two agents' views of one pole lie 0.3-0.8 m apart (docs/SCENEGRAPH.md)
+    pole = (0.1, 0.1, 4.0)
+    state = FusionState(FusionParams(min_keyframes=1))
+    state.add_observations([StaticObservation(0, "pole", box(3.0, 0, size=pole), ("a", 0)),
+                            StaticObservation(1, "pole", box(3.1, 0, size=pole), ("b", 0))],
+                           {("a", 0): pose(), ("b", 0): pose()})
+    diff = state.apply_poses({("b", 0): pose(0.0, 1.2)})  # 1.2 m off: still within the pole's 1.5 m
+    assert len(state) == 1 and not [e for e in diff.events if e.kind == "split"]
+    diff = state.apply_poses({("b", 0): pose(0.0, 1.7)})
+    assert len(state) == 2 and [e.kind for e in diff.events].count("split") == 1
+
+
+def test_partial_views_of_one_crown_within_the_gap_stay_linked_and_a_wider_gap_splits():
+    # two halves of one crown (3 x 1.5 m each, centres 1.6 m apart: beyond the tree's 1.0 m centre distance)
+    half = (3.0, 1.5, 4.0)
+    state = FusionState(FusionParams(min_keyframes=1))
+    state.add_observations([StaticObservation(0, "tree", box(0, 0, 2, half), ("a", 0)),
+                            StaticObservation(1, "tree", box(0, 1.6, 2, half), ("b", 0))],
+                           {("a", 0): pose(), ("b", 0): pose()})
+    assert len(state) == 1  # they overlap by 0.1 m
+    state.apply_poses({("b", 0): pose(0.0, 0.3)})  # now 0.2 m apart: within the 0.5 m gap
+    assert len(state) == 1
+    state.apply_poses({("b", 0): pose(0.0, 0.7)})  # 0.6 m apart
+    assert len(state) == 2
+    state.apply_poses({("b", 0): pose(0.0, 0.3)})  # back within the gap: one object again
+    assert len(state) == 1
+    no_gap = FusionState(FusionParams(min_keyframes=1, link_gap_m=()))  # the same 0.2 m without the gap rule
+    no_gap.add_observations([StaticObservation(0, "tree", box(0, 0, 2, half), ("a", 0)),
+                             StaticObservation(1, "tree", box(0, 1.9, 2, half), ("b", 0))],
+                            {("a", 0): pose(), ("b", 0): pose()})
+    assert len(no_gap) == 2
+
+
+def test_different_classes_join_by_centre_only_within_the_cross_class_distance():
+    state = FusionState(FusionParams(min_keyframes=1))
+    thin = (0.1, 0.1, 3.0)
+    state.add_observations([StaticObservation(0, "pole", box(0, 0, size=thin), "k"),
+                            StaticObservation(1, "traffic light", box(0.4, 0, size=thin), "k"),
+                            StaticObservation(2, "traffic sign", box(0, 10.0, size=thin), "k"),
+                            StaticObservation(3, "pole", box(0.7, 10.0, size=thin), "k")], {"k": pose()})
+    assert {o.members for o in state.objects.values()} == {frozenset({0, 1}), frozenset({2}), frozenset({3})}
 
 
 def test_the_distance_gate_is_found_across_grid_cells():
