@@ -165,6 +165,12 @@ def _execute(conn: sa.Connection, sql: str, params: dict) -> list:
         cursor.close()
 
 
+def newest_revision(conn: sa.Connection) -> int:
+    """The newest graph revision (scene_reads.current_revision) on the driver cursor, as the search runs: what an
+    as-of query reads first to tell a past revision from the current graph."""
+    return _execute(conn, CURRENT_REVISION_SQL, {})[0][0]
+
+
 @dataclass(frozen=True)
 class SearchResult:
     revision: int | None  # the graph revision a current search saw, rows or none (None for as-of searches)

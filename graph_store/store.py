@@ -29,7 +29,7 @@ from urbansg.core.records import (
     AgentRecord, AgentTransformRecord, KeyframePoseRecord, KeyframeRecord, ObservationBatchRecord,
     PoseRevisionRecord, WriteOutcome, WriteStatus,
 )
-from graph_store import current_nodes, scene_reads
+from graph_store import current_nodes, queries, scene_reads
 from graph_store.scene_writer import GraphRevisionWriter
 from urbansg.core.errors import NotFoundError, StoreError
 
@@ -294,7 +294,7 @@ class Store:
 
     def current_graph_revision(self) -> int:
         with self.read() as conn:
-            return scene_reads.current_revision(conn)
+            return queries.newest_revision(conn)  # on the driver cursor, as the node search runs
 
     def nodes_as_of(self, revision: int | None = None, layer: str | None = None):
         with self.read() as conn:
