@@ -15,7 +15,7 @@ issued directly as one index probe on the driver's own connection, no SQLAlchemy
 its zone maps, then the exact distance), selecting the same columns (as of a revision: every version column and
 the node's layer and kind, joined in), and the 10 nearest nodes ordered by distance
 (``<->`` on the GiST index; DuckDB: a top-k over the table); ``*_vs_probe`` is the query layer's p50 over the
-probe's (target <= 2x).
+probe's (target <= 2x), each query layer call alternating with its probe's so that both see the same load.
 
     .venv/bin/python -m bench.query [--versions 1000000] [--queries 200] [--backends duckdb,postgresql]
 """
@@ -177,6 +177,22 @@ def timed(fn, args_list) -> dict:
     return percentiles(times, cpu)
 
 
+def timed_pair(fn_a, fn_b, args_list) -> tuple[dict, dict]:
+    """``timed`` for two functions alternating call by call on the same arguments (a, b, a, b, ...), so a change of
+    the machine's load during the measurement reaches both alike and their ratio holds on a shared machine."""
+    for args in args_list[:5]:
+        fn_a(*args)
+        fn_b(*args)
+    samples = {fn: ([], []) for fn in (fn_a, fn_b)}
+    for args in args_list:
+        for fn in (fn_a, fn_b):
+            t0, c0 = time.perf_counter(), time.process_time()
+            fn(*args)
+            samples[fn][0].append(time.perf_counter() - t0)
+            samples[fn][1].append(time.process_time() - c0)
+    return percentiles(*samples[fn_a]), percentiles(*samples[fn_b])
+
+
 def naive_radius(store, cx: float, cy: float, revision: int | None = None) -> list:
     view = "objects" if revision is None else "objects_history"
     as_of = "" if revision is None else f" AND valid_from <= {revision} AND (valid_to IS NULL OR valid_to > {revision})"
@@ -236,20 +252,22 @@ def measure(store, n_queries: int, n_nodes: int, alternative: bool = True) -> di
     count = len(find_nodes(store, NodeQuery(near=centres[0], radius=50)).matches)
     figures = {
         "results_per_radius_query": count,
-        "radius_50m": timed(lambda c: find_nodes(store, NodeQuery(near=c, radius=50)), [(c,) for c in centres]),
         "radius_50m_text": timed(lambda c: find_nodes(store, NodeQuery(near=c, radius=50, text="traffic signal",
                                                                        min_score=0.6)), [(c,) for c in centres]),
-        "as_of_radius_50m": timed(lambda c: find_nodes(store, NodeQuery(near=c, radius=50, revision=mid)),
-                                  [(c,) for c in centres]),
-        "nearest_10": timed(lambda c: find_nodes(store, NodeQuery(near=c, k=10)), [(c,) for c in centres]),
         "node_history": timed(lambda n: node_history(store, n),
                               [(int(n),) for n in rng.integers(1, n_nodes + 1, n_queries)]),
     }
     raw = store.engine.raw_connection()
     try:
-        figures["probe_radius_50m"] = timed(lambda c: direct_probe(store, raw, *c), [(c,) for c in centres])
-        figures["probe_as_of_radius_50m"] = timed(lambda c: direct_probe(store, raw, *c, mid), [(c,) for c in centres])
-        figures["probe_nearest_10"] = timed(lambda c: direct_nearest(store, raw, *c), [(c,) for c in centres])
+        # each query layer call and its probe alternate (timed_pair): the ratio is of the same moments' load
+        for key, layer, probe in (
+                ("radius_50m", lambda c: find_nodes(store, NodeQuery(near=c, radius=50)),
+                 lambda c: direct_probe(store, raw, *c)),
+                ("as_of_radius_50m", lambda c: find_nodes(store, NodeQuery(near=c, radius=50, revision=mid)),
+                 lambda c: direct_probe(store, raw, *c, mid)),
+                ("nearest_10", lambda c: find_nodes(store, NodeQuery(near=c, k=10)),
+                 lambda c: direct_nearest(store, raw, *c))):
+            figures[key], figures[f"probe_{key}"] = timed_pair(layer, probe, [(c,) for c in centres])
         got = [m.node.node_id for m in find_nodes(store, NodeQuery(near=centres[0], k=10)).matches]
         assert sorted(got) == sorted(r[0] for r in direct_nearest(store, raw, *centres[0])), "k nearest disagree"
         got = sorted(m.node.node_id for m in find_nodes(store, NodeQuery(near=centres[0], radius=50)).matches)
