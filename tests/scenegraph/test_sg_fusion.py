@@ -177,13 +177,14 @@ def test_classes_never_mix_without_a_confusable_group_and_unfused_classes_are_ig
 LINK_M = {"tree": 1.0, "traffic sign": 1.0, "traffic light": 1.0, "pole": 1.5}  # the documented defaults, restated
 GAP_M = {"tree": 0.5}
 CROSS_CLASS_M = 0.5
+CROSS_OVERLAP = 0.4
 CONFUSABLE = {"tree", "traffic sign", "traffic light", "pole"}
 
 
 def _oracle_partition(obs, poses, threshold) -> set[frozenset]:
     """All pairs, boxes moved into the world by hand (yaw-only poses), networkx components. Link rule as
     documented: same class: overlap >= threshold, centres within the class's link distance, or footprints
-    (shapely polygons, z intervals overlapping) within its link gap; two classes of the confusable group: half
+    (shapely polygons, z intervals overlapping) within its link gap; two classes of the confusable group: 40 %
     of the smaller box shared, or centres within 0.5 m."""
     world = {}
     for o in obs:
@@ -204,7 +205,7 @@ def _oracle_partition(obs, poses, threshold) -> set[frozenset]:
                              or gap_m <= GAP_M.get(la, -1.0)):
                 g.add_edge(a, b)
             elif la != lb and {la, lb} <= CONFUSABLE and (
-                    overlap_ratio(ga, gb) >= 0.5 or centre_m <= CROSS_CLASS_M):
+                    overlap_ratio(ga, gb) >= CROSS_OVERLAP or centre_m <= CROSS_CLASS_M):
                 g.add_edge(a, b)
     return {frozenset(c) for c in nx.connected_components(g)}
 

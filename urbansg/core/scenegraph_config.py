@@ -46,7 +46,7 @@ class FusionParams:
     # -- association across partial views and confusable labels (issue 14) --
     vote_only_classes: tuple[str, ...] = ("pole",)  # fused and voted, never a confirmed object (not a paper class)
     confusable: tuple[tuple[str, ...], ...] = (("tree", "traffic sign", "traffic light", "pole"),)  # may associate
-    cross_class_overlap: float = 0.5  # different classes of one group link when this much of the smaller box is shared ...
+    cross_class_overlap: float = 0.4  # different classes of one group link when this much of the smaller box is shared ...
     link_distance_m: tuple[tuple[str, float], ...] = (("tree", 1.0), ("traffic sign", 1.0), ("traffic light", 1.0),
                                                      ("pole", 1.5))  # same class: ground-plane centres this close link
     link_gap_m: tuple[tuple[str, float], ...] = (("tree", 0.5),)  # same class: footprints this close link
