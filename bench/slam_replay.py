@@ -12,14 +12,20 @@ Against the ground truth, each replay also prints the loop closures' precision (
 keyframe of another agent, or of their own agent's from at least ``--revisit-travel-m`` (50 m of driving) earlier,
 counted as found when an accepted loop edge touches the keyframe or one of its ``--revisit-slack`` neighbours in its
 agent's sequence (a loop closure is made once per stretch of a revisit, not at every keyframe of it). And the Scan
-Context query and GICP verification cost per keyframe, from the worker's own timings in its revisions.
+Context query and GICP verification cost per keyframe, from the worker's own timings in its revisions (wall
+clock), and the verification's process CPU time per keyframe (``verification_cpu``: ``SlamEngine._verify`` and
+``_confirm_join`` timed with ``time.process_time``, the same calls whose wall time the worker reports; on a shared
+machine the CPU figure is the one to compare) with the number of GICP verifications.
 """
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import shutil
+import time
 from collections import Counter
+from contextlib import contextmanager
 from pathlib import Path
 
 
@@ -39,6 +45,42 @@ def stored_keyframes(url: str) -> list:
             out += batch
             after = batch[-1].arrival
     return out
+
+
+@contextmanager
+def verification_cpu():
+    """Process CPU seconds spent in the engine's verification entry points while the block runs: yields a dict
+    whose "s" grows. Wraps the methods of the class, so it measures old and new engine code alike."""
+    import slam.engine
+    from slam.engine import SlamEngine
+
+    spent = {"s": 0.0, "gicp": 0}
+    verify_loop = slam.engine.verify_loop
+
+    def counted(*args, **kwargs):
+        spent["gicp"] += 1
+        return verify_loop(*args, **kwargs)
+
+    originals = {name: getattr(SlamEngine, name) for name in ("_verify", "_confirm_join")}
+
+    def timed(method):
+        def wrapper(*args, **kwargs):
+            t0 = time.process_time()
+            try:
+                return method(*args, **kwargs)
+            finally:
+                spent["s"] += time.process_time() - t0
+        return wrapper
+
+    for name, method in originals.items():
+        setattr(SlamEngine, name, timed(method))
+    slam.engine.verify_loop = counted
+    try:
+        yield spent
+    finally:
+        for name, method in originals.items():
+            setattr(SlamEngine, name, method)
+        slam.engine.verify_loop = verify_loop
 
 
 def replay(keyframes: list, url: str, chunk: int = 10) -> tuple[dict, list]:
@@ -138,6 +180,8 @@ def main() -> None:
                         help="... of one agent: at least this much driving apart")
     parser.add_argument("--revisit-slack", type=int, default=2, help="neighbour keyframes that count as found")
     parser.add_argument("--out", default="/tmp/slam-replay")
+    parser.add_argument("--edges-out", default=None,
+                        help="write each replay's loop edges as JSON lines (to compare two versions of the code)")
     args = parser.parse_args()
     keyframes = stored_keyframes(f"duckdb:///{Path(args.store).resolve()}")
     if args.spec is None:
@@ -153,12 +197,21 @@ def main() -> None:
         shutil.rmtree(out, ignore_errors=True)
         out.mkdir(parents=True)
         url = f"duckdb:///{out / 'replay.duckdb'}"
-        maps, edges = replay(order, url)
+        with verification_cpu() as cpu:
+            maps, edges = replay(order, url)
         joined += len(set(maps.values())) == 1
         cost = loop_cost_ms(url)
+        cost["verification_cpu"] = cpu["s"] * 1e3 / len(order)
+        if args.edges_out:
+            with open(args.edges_out, "a") as f:
+                for e in edges:
+                    f.write(json.dumps({"order": i, "target": list(e.target), "source": list(e.source),
+                                        "kind": e.kind, "joined": bool(e.joined), "fitness": e.fitness,
+                                        "T": [round(float(x), 9) for x in e.T_target_source.ravel()]}) + "\n")
         print(f"{len(order)} keyframes in {args.order} order{f' (seed {i})' if args.order == 'lag' else ''}; "
               + "\n".join(summary(maps, edges, gt, places, args.revisit_slack))
-              + "\n  per keyframe: " + ", ".join(f"{k} {v:.1f} ms" for k, v in sorted(cost.items())), flush=True)
+              + "\n  per keyframe: " + ", ".join(f"{k} {v:.1f} ms" for k, v in sorted(cost.items()))
+              + f"; {cpu['gicp']} verifications", flush=True)
     print(f"all maps joined in {joined} of {len(orders)} orders")
 
 
