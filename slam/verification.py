@@ -46,6 +46,16 @@ def prepare_for_matching(points: np.ndarray, labels: np.ndarray | None, config: 
     return prepare_scan(kept, RegistrationConfig(voxel_size=config.scan_voxel, num_threads=config.prepare_threads))
 
 
+def coarse_fitness_hopeless(coarse_fitness: float, config: SlamConfig) -> bool:
+    """Whether the coarse stage's fitness is so far above the limit that the fine stage cannot bring it under.
+
+    Not a proof: the fine stage (1 m correspondences, from the coarse result) changed the fitness by a factor
+    0.66-1.20 in 883 two-stage verifications of showcase replays (docs/SLAM.md), and no accepted loop had a coarse
+    fitness above 0.99 times the limit; ``verify_coarse_fitness_factor`` = 1.5 leaves a margin."""
+    factor = config.verify_coarse_fitness_factor
+    return factor > 0 and not coarse_fitness <= factor * config.verify_max_fitness
+
+
 def verify_loop(target: PreparedScan, source: PreparedScan, T_target_source_init: np.ndarray,
                 config: SlamConfig = SlamConfig()) -> LoopVerdict:
     base = RegistrationConfig(voxel_size=config.scan_voxel, num_threads=config.verify_threads,
@@ -54,6 +64,10 @@ def verify_loop(target: PreparedScan, source: PreparedScan, T_target_source_init
                       replace(base, max_correspondence_distance=config.verify_coarse_corr), config.verify_fitness_gate)
     if not coarse.converged:  # refused whatever the fine stage would give: skip it
         return LoopVerdict(False, coarse.T_target_source, coarse.fitness, coarse.inlier_ratio, False, "not converged")
+    if coarse_fitness_hopeless(coarse.fitness, config):
+        return LoopVerdict(False, coarse.T_target_source, coarse.fitness, coarse.inlier_ratio, True,
+                           f"coarse fitness {coarse.fitness:.3f} > {config.verify_coarse_fitness_factor:g} x "
+                           f"{config.verify_max_fitness}")
     fine = register(target, source, coarse.T_target_source,
                     replace(base, max_correspondence_distance=config.verify_fine_corr), config.verify_fitness_gate)
     T = fine.T_target_source

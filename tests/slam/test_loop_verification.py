@@ -53,7 +53,7 @@ def test_wrong_places_are_rejected(sim_keyframes):
     chosen = [far[i] for i in rng.choice(len(far), 12, replace=False)]
     verdicts = [_verify(sim_keyframes, a, b) for a, b in chosen]
     assert not [v for v in verdicts if v.accepted]
-    assert {v.reason.split()[0] for v in verdicts} <= {"fitness", "inlier", "offset", "not"}
+    assert {v.reason.split()[0] for v in verdicts} <= {"fitness", "inlier", "offset", "not", "coarse"}
 
 
 def test_a_lax_configuration_would_accept_a_wrong_place(sim_keyframes):
@@ -130,3 +130,32 @@ def test_the_looser_fitness_of_map_joins_still_refuses_a_canyon_slide(offset):
     assert not verdict.accepted and verdict.reason.startswith("degenerate"), verdict.reason
     lax = verify_loop(target, source, np.eye(4), join.model_copy(update={"verify_min_eigenvalue": 0.0}))
     assert lax.accepted and abs(lax.T_target_source[0, 3] - offset) > 1.0
+
+
+def test_the_coarse_fitness_bound_refuses_only_what_the_fine_stage_would_refuse(sim_keyframes):
+    """``verify_coarse_fitness_factor`` skips the fine stage when the coarse fitness is far above the limit. Oracle:
+    the full two-stage verification (the bound off) of the same pairs - near ones (accepted), a few metres apart
+    and far ones (refused) - accepts exactly the same pairs with bit-for-bit the same transforms; the bound is
+    exercised (some pairs are refused by it) and it is what this test checks (a bound of 0.5x refuses a pair the
+    full verification accepts)."""
+    rng = np.random.default_rng(2)
+    near = _pairs(sim_keyframes, 0.0, 2.0)
+    mid = _pairs(sim_keyframes, 3.0, 10.0)
+    far = _pairs(sim_keyframes, 60.0, 1e9)
+    chosen = [near[i] for i in rng.choice(len(near), 6, replace=False)] + \
+        [mid[i] for i in rng.choice(len(mid), 6, replace=False)] + [far[i] for i in rng.choice(len(far), 8, replace=False)]
+    bounded, full = SlamConfig(), SlamConfig(verify_coarse_fitness_factor=0.0)
+    assert bounded.verify_coarse_fitness_factor > 0
+    with_bound = [_verify(sim_keyframes, a, b, bounded) for a, b in chosen]
+    oracle = [_verify(sim_keyframes, a, b, full) for a, b in chosen]
+    assert [v.accepted for v in with_bound] == [v.accepted for v in oracle]
+    assert sum(v.accepted for v in oracle) >= 3
+    for v, o in zip(with_bound, oracle):
+        if o.accepted:
+            np.testing.assert_array_equal(v.T_target_source, o.T_target_source)
+            assert v.fitness == o.fitness
+    skipped = [v for v in with_bound if v.reason.startswith("coarse fitness")]
+    assert skipped and all(not o.accepted for v, o in zip(with_bound, oracle) if v.reason.startswith("coarse fitness"))
+    too_tight = SlamConfig(verify_coarse_fitness_factor=0.5)
+    assert any(o.accepted and not _verify(sim_keyframes, a, b, too_tight).accepted
+               for (a, b), o in zip(chosen, oracle))

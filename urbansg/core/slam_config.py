@@ -47,6 +47,7 @@ class SlamConfig(BaseModel):
     join_confirm_max_dist: float = Field(10.0, description="a confirming keyframe's predicted position must be this close (m) to a keyframe of the other map")
     verify_threads: int = Field(1, description="small_gicp alignment threads (1 keeps results bit-for-bit reproducible)")
     verify_max_iterations: int = Field(20, description="GICP iterations per stage (wrong places rarely converge)")
+    verify_coarse_fitness_factor: float = Field(1.5, description="refuse a candidate without the fine stage when the coarse stage's fitness exceeds this times the fitness limit (0: off; docs/SLAM.md: the fine stage changed the fitness by at most 1.2x on the showcase replays)")
     prepare_threads: int = Field(1, description="threads for downsampling and covariances of a scan prepared for verification (docs/SLAM.md: more lose on a busy machine)")
     drop_dynamic: bool = Field(True, description="drop car/person/bicyclist and moving-class points before matching")
     scan_cache_size: int = Field(2000, description="prepared scans kept in memory (others are read from the store)")
