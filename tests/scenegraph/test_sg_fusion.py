@@ -175,7 +175,8 @@ def test_classes_never_mix_without_a_confusable_group_and_unfused_classes_are_ig
 
 # --- incremental against a brute-force oracle ----------------------------------------------------------
 LINK_M = {"tree": 1.0, "traffic sign": 1.0, "traffic light": 1.0, "pole": 1.5}  # the documented defaults, restated
-GAP_M = {"tree": 0.5}
+GAP_M = {"tree": 0.5}  # not the default (off): these tests run the fusion and the oracle with it on
+WITH_GAP = FusionParams(link_gap_m=tuple(GAP_M.items()))
 CROSS_CLASS_M = 0.5
 CROSS_OVERLAP = 0.4
 CONFUSABLE = {"tree", "traffic sign", "traffic light", "pole"}
@@ -214,7 +215,7 @@ def _oracle_partition(obs, poses, threshold) -> set[frozenset]:
 def test_incremental_pose_revisions_equal_a_brute_force_recomputation(seed):
     rng = np.random.default_rng(seed)
     obs, poses = _scene(seed, 25, 3)
-    state, store = FusionState(), ModelStore()
+    state, store = FusionState(WITH_GAP), ModelStore()
     store.apply(state.add_observations(obs, poses))
     assert partition(state) == _oracle_partition(obs, poses, 0.01)
     kinds = set()
@@ -237,7 +238,7 @@ def test_cost_of_a_pose_change_scales_with_what_moved_not_the_map():
         key = ("a", k)
         poses[key] = pose(2.0 * k, 0.0)
         obs.append(StaticObservation(k, "tree", box(rng.normal(0, 0.2), 5.0 + rng.normal(0, 0.2)), key))
-    state = FusionState()
+    state = FusionState(WITH_GAP)
     state.add_observations(obs, poses)
     diff = state.apply_poses({("a", 1500): pose(2.0 * 1500 + 0.3, 0.0)})
     assert diff.diagnostics["moved_observations"] == 1
@@ -289,7 +290,7 @@ def test_partition_with_maps_equals_the_oracle_per_map(seed):
     rng = np.random.default_rng(seed)
     obs, poses = _scene(seed, 25, 3)
     maps = {k: f"m{int(rng.integers(3))}" for k in poses}
-    state = FusionState()
+    state = FusionState(WITH_GAP)
     state.assign_maps(maps)
     state.add_observations(obs, poses)
 

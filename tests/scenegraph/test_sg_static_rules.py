@@ -141,10 +141,11 @@ def test_two_agents_views_of_one_pole_stay_one_object_across_a_revision_that_mov
     assert len(state) == 2 and [e.kind for e in diff.events].count("split") == 1
 
 
-def test_partial_views_of_one_crown_within_the_gap_stay_linked_and_a_wider_gap_splits():
-    # two halves of one crown (3 x 1.5 m each, centres 1.6 m apart: beyond the tree's 1.0 m centre distance)
+def test_partial_views_of_one_crown_within_the_link_gap_stay_linked_and_a_wider_gap_splits():
+    # two halves of one crown (3 x 1.5 m each, centres 1.6 m apart: beyond the tree's 1.0 m centre distance); the
+    # gap rule is off by default (it merged neighbouring Oxford trees), on here
     half = (3.0, 1.5, 4.0)
-    state = FusionState(FusionParams(min_keyframes=1))
+    state = FusionState(FusionParams(min_keyframes=1, link_gap_m=(("tree", 0.5),)))
     state.add_observations([StaticObservation(0, "tree", box(0, 0, 2, half), ("a", 0)),
                             StaticObservation(1, "tree", box(0, 1.6, 2, half), ("b", 0))],
                            {("a", 0): pose(), ("b", 0): pose()})
@@ -155,7 +156,7 @@ def test_partial_views_of_one_crown_within_the_gap_stay_linked_and_a_wider_gap_s
     assert len(state) == 2
     state.apply_poses({("b", 0): pose(0.0, 0.3)})  # back within the gap: one object again
     assert len(state) == 1
-    no_gap = FusionState(FusionParams(min_keyframes=1, link_gap_m=()))  # the same 0.2 m without the gap rule
+    no_gap = FusionState(FusionParams(min_keyframes=1))  # the same 0.2 m without the gap rule (the default)
     no_gap.add_observations([StaticObservation(0, "tree", box(0, 0, 2, half), ("a", 0)),
                              StaticObservation(1, "tree", box(0, 1.9, 2, half), ("b", 0))],
                             {("a", 0): pose(), ("b", 0): pose()})
