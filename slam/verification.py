@@ -14,7 +14,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from urbansg.lidar.degeneracy import hessian_eigen
-from urbansg.lidar.registration import PreparedScan, RegistrationConfig, prepare_scan, register
+from urbansg.lidar.registration import PreparedScan, RegistrationConfig, fitness_score, prepare_scan, register
 from urbansg.core.slam_config import SlamConfig
 
 # SemanticKITTI classes treated as dynamic: car, person, bicyclist, and every moving-* class.
@@ -58,18 +58,24 @@ def coarse_fitness_hopeless(coarse_fitness: float, config: SlamConfig) -> bool:
 
 def verify_loop(target: PreparedScan, source: PreparedScan, T_target_source_init: np.ndarray,
                 config: SlamConfig = SlamConfig()) -> LoopVerdict:
-    base = RegistrationConfig(voxel_size=config.scan_voxel, num_threads=config.verify_threads,
-                              max_iterations=config.verify_max_iterations)
+    # Each stage stops after its own number of iterations: GICP stops as soon as it converges, so a match that
+    # converges within the limit gets bit-for-bit the result it would get with more.
+    base = RegistrationConfig(voxel_size=config.scan_voxel, num_threads=config.verify_threads)
     coarse = register(target, source, T_target_source_init,
-                      replace(base, max_correspondence_distance=config.verify_coarse_corr), config.verify_fitness_gate)
+                      replace(base, max_correspondence_distance=config.verify_coarse_corr,
+                              max_iterations=min(config.verify_max_iterations, config.verify_coarse_max_iterations)),
+                      None)  # its fitness only when it converged
     if not coarse.converged:  # refused whatever the fine stage would give: skip it
-        return LoopVerdict(False, coarse.T_target_source, coarse.fitness, coarse.inlier_ratio, False, "not converged")
-    if coarse_fitness_hopeless(coarse.fitness, config):
-        return LoopVerdict(False, coarse.T_target_source, coarse.fitness, coarse.inlier_ratio, True,
-                           f"coarse fitness {coarse.fitness:.3f} > {config.verify_coarse_fitness_factor:g} x "
+        return LoopVerdict(False, coarse.T_target_source, float("nan"), coarse.inlier_ratio, False, "not converged")
+    coarse_fitness = fitness_score(target, source, coarse.T_target_source, config.verify_fitness_gate)
+    if coarse_fitness_hopeless(coarse_fitness, config):
+        return LoopVerdict(False, coarse.T_target_source, coarse_fitness, coarse.inlier_ratio, True,
+                           f"coarse fitness {coarse_fitness:.3f} > {config.verify_coarse_fitness_factor:g} x "
                            f"{config.verify_max_fitness}")
     fine = register(target, source, coarse.T_target_source,
-                    replace(base, max_correspondence_distance=config.verify_fine_corr), config.verify_fitness_gate)
+                    replace(base, max_correspondence_distance=config.verify_fine_corr,
+                            max_iterations=min(config.verify_max_iterations, config.verify_fine_max_iterations)),
+                    config.verify_fitness_gate)
     T = fine.T_target_source
     offset = float(np.linalg.norm(T[:3, 3]))
     if not fine.converged:

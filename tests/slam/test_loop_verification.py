@@ -11,6 +11,10 @@ from slam_testkit import labels_of
 from urbansg.core.geometry import pose_error, pose_from_xy_yaw
 
 
+# the stage limits of before verify_coarse_max_iterations / verify_fine_max_iterations (20 per stage)
+TWENTY_ITERATIONS = dict(verify_coarse_max_iterations=20, verify_fine_max_iterations=20)
+
+
 def _by_key(sim):
     return {(r.agent_id, r.seq): r for r in sim.records}
 
@@ -102,17 +106,20 @@ def test_a_match_that_cannot_tell_where_along_a_street_canyon_is_rejected(recess
     prediction, 0 m): the Hessian flags it; the same street with irregular doorway recesses and a T-junction ahead is accepted at the
     true 2 m."""
     rng = np.random.default_rng(11)
-    config = SlamConfig()
+    config = SlamConfig(**TWENTY_ITERATIONS)  # the featureless slide takes more than the default stage limits
     doors = np.cumsum(rng.uniform(1.5, 6.0, 40)) - 60.0 if recesses else None
     target = prepare_for_matching(_canyon(rng, 0.0, doors), None, config)
     source = prepare_for_matching(_canyon(rng, 2.0, doors), None, config)
     verdict = verify_loop(target, source, np.eye(4), config)
+    default = verify_loop(target, source, np.eye(4), SlamConfig())
     if recesses:
         assert verdict.accepted, verdict.reason
         assert abs(verdict.T_target_source[0, 3] - 2.0) < 0.2
+        assert default.accepted and np.array_equal(default.T_target_source, verdict.T_target_source)
     else:
         assert not verdict.accepted and verdict.reason.startswith("degenerate"), verdict.reason
-        lax = verify_loop(target, source, np.eye(4), SlamConfig(verify_min_eigenvalue=0.0))
+        assert not default.accepted, default.reason  # (it does not converge within the default limits)
+        lax = verify_loop(target, source, np.eye(4), SlamConfig(verify_min_eigenvalue=0.0, **TWENTY_ITERATIONS))
         assert lax.accepted and abs(lax.T_target_source[0, 3] - 2.0) > 1.0  # what the check prevents
 
 
@@ -122,12 +129,15 @@ def test_the_looser_fitness_of_map_joins_still_refuses_a_canyon_slide(offset):
     but the street-canyon check still applies to them: a featureless canyon seen 2 and 5 m apart (the Oxford
     wrong loops slid 3.9 and 6.4 m) is refused as degenerate, and would have slid without the check."""
     rng = np.random.default_rng(11)
-    base = SlamConfig()
+    base = SlamConfig(**TWENTY_ITERATIONS)  # the featureless slide takes more than the default stage limits
     join = base.model_copy(update={"verify_max_fitness": base.verify_max_fitness_join})
     target = prepare_for_matching(_canyon(rng, 0.0, None), None, join)
     source = prepare_for_matching(_canyon(rng, offset, None), None, join)
     verdict = verify_loop(target, source, np.eye(4), join)
     assert not verdict.accepted and verdict.reason.startswith("degenerate"), verdict.reason
+    default = SlamConfig()
+    assert not verify_loop(target, source, np.eye(4),
+                           default.model_copy(update={"verify_max_fitness": default.verify_max_fitness_join})).accepted
     lax = verify_loop(target, source, np.eye(4), join.model_copy(update={"verify_min_eigenvalue": 0.0}))
     assert lax.accepted and abs(lax.T_target_source[0, 3] - offset) > 1.0
 
@@ -159,3 +169,31 @@ def test_the_coarse_fitness_bound_refuses_only_what_the_fine_stage_would_refuse(
     too_tight = SlamConfig(verify_coarse_fitness_factor=0.5)
     assert any(o.accepted and not _verify(sim_keyframes, a, b, too_tight).accepted
                for (a, b), o in zip(chosen, oracle))
+
+
+def test_the_stage_iteration_limits_keep_every_match_that_converges_within_them(sim_keyframes):
+    """``verify_coarse_max_iterations`` / ``verify_fine_max_iterations`` (10) stop GICP sooner than the 20 iterations
+    per stage before. Oracle: the same pairs verified with 20 per stage. GICP stops when it converges, so every pair
+    accepted with 20 is accepted with the limits at bit-for-bit the same transform and fitness, and nothing new is
+    accepted; the limit is exercised (some candidate runs out of coarse iterations), and one iteration per stage
+    would refuse a pair that 20 accept (the comparison can fail)."""
+    rng = np.random.default_rng(3)
+    near = _pairs(sim_keyframes, 0.0, 2.0)
+    mid = _pairs(sim_keyframes, 3.0, 10.0)
+    far = _pairs(sim_keyframes, 60.0, 1e9)
+    chosen = [near[i] for i in rng.choice(len(near), 6, replace=False)] + \
+        [mid[i] for i in rng.choice(len(mid), 8, replace=False)] + [far[i] for i in rng.choice(len(far), 8, replace=False)]
+    limited = SlamConfig()
+    assert limited.verify_coarse_max_iterations < limited.verify_max_iterations
+    twenty = SlamConfig(**TWENTY_ITERATIONS)
+    with_limits = [_verify(sim_keyframes, a, b, limited) for a, b in chosen]
+    oracle = [_verify(sim_keyframes, a, b, twenty) for a, b in chosen]
+    assert [v.accepted for v in with_limits] == [v.accepted for v in oracle]
+    assert sum(v.accepted for v in oracle) >= 3
+    for v, o in zip(with_limits, oracle):
+        if o.accepted:
+            np.testing.assert_array_equal(v.T_target_source, o.T_target_source)
+            assert v.fitness == o.fitness
+    assert any(v.reason == "not converged" and o.reason != "not converged" for v, o in zip(with_limits, oracle))
+    one = SlamConfig(verify_coarse_max_iterations=1, verify_fine_max_iterations=1)
+    assert any(o.accepted and not _verify(sim_keyframes, a, b, one).accepted for (a, b), o in zip(chosen, oracle))
