@@ -6,9 +6,8 @@ Definition (independent of observation order): the link graph has an edge betwee
 map (``maps``: keyframes whose relative pose is known; keyframes of maps not yet joined are in frames unknown to
 each other, so their observations never link) and the same canonical class when overlap volume / smaller box
 volume >= ``overlap_threshold``, their ground-plane centres are within the class's ``link_distance_m`` or their
-footprints within its ``link_gap_m``, and between two classes of one ``confusable`` group when the overlap is >=
-``cross_class_overlap`` of the smaller box or the centres are within ``cross_class_distance_m`` (boxes in the world through their keyframe's
-current pose; see ``scenegraph.boxes``). Objects = connected components of that graph (chains are allowed:
+footprints within its ``link_gap_m`` (off by default), and between two classes of one ``confusable`` group when
+the overlap is >= ``cross_class_overlap`` of the smaller box (boxes in the world through their keyframe's current pose; see ``scenegraph.boxes``). Objects = connected components of that graph (chains are allowed:
 A-B and B-C linked make one object even if A and C do not). Per object: class = score-weighted vote; box =
 box of all members' world points (``box_from_world_points``; without points ``fuse_boxes``, medians);
 existence = noisy-or of each keyframe's best score; confirmed = output class, >= ``min_keyframes``
@@ -196,12 +195,12 @@ class FusionState:
         overlap (>= overlap_threshold of the smaller), the ground-plane centres are within the class's link
         distance, or the footprints are within its link gap (partial views of one object stay linked when a
         pose revision moves one of them a little); different classes of one confusable group: >=
-        cross_class_overlap of the smaller box, or centres within cross_class_distance_m."""
+        cross_class_overlap of the smaller box."""
         if self._group[a.label] != self._group[b.label]:
             return False
         d = math.hypot(h.center[0] - g.center[0], h.center[1] - g.center[1])
         same = a.label == b.label
-        if d <= (self._reach[a.label] if same else self.params.cross_class_distance_m):
+        if same and d <= self._reach[a.label]:
             return True
         gap = self._gap[a.label] if same else 0.0
         if d > g.xy_radius() + h.xy_radius() + gap:

@@ -177,16 +177,14 @@ def test_classes_never_mix_without_a_confusable_group_and_unfused_classes_are_ig
 LINK_M = {"tree": 1.0, "traffic sign": 1.0, "traffic light": 1.0, "pole": 1.5}  # the documented defaults, restated
 GAP_M = {"tree": 0.5}  # not the default (off): these tests run the fusion and the oracle with it on
 WITH_GAP = FusionParams(link_gap_m=tuple(GAP_M.items()))
-CROSS_CLASS_M = 0.5
-CROSS_OVERLAP = 0.4
 CONFUSABLE = {"tree", "traffic sign", "traffic light", "pole"}
 
 
 def _oracle_partition(obs, poses, threshold) -> set[frozenset]:
     """All pairs, boxes moved into the world by hand (yaw-only poses), networkx components. Link rule as
     documented: same class: overlap >= threshold, centres within the class's link distance, or footprints
-    (shapely polygons, z intervals overlapping) within its link gap; two classes of the confusable group: 40 %
-    of the smaller box shared, or centres within 0.5 m."""
+    (shapely polygons, z intervals overlapping) within its link gap; two classes of the confusable group: half of
+    the smaller box shared."""
     world = {}
     for o in obs:
         T = poses[o.keyframe]
@@ -205,8 +203,7 @@ def _oracle_partition(obs, poses, threshold) -> set[frozenset]:
             if la == lb and (overlap_ratio(ga, gb) >= threshold or centre_m <= LINK_M.get(la, 0.0)
                              or gap_m <= GAP_M.get(la, -1.0)):
                 g.add_edge(a, b)
-            elif la != lb and {la, lb} <= CONFUSABLE and (
-                    overlap_ratio(ga, gb) >= CROSS_OVERLAP or centre_m <= CROSS_CLASS_M):
+            elif la != lb and {la, lb} <= CONFUSABLE and overlap_ratio(ga, gb) >= 0.5:
                 g.add_edge(a, b)
     return {frozenset(c) for c in nx.connected_components(g)}
 

@@ -46,11 +46,10 @@ class FusionParams:
     # -- association across partial views and confusable labels (issue 14) --
     vote_only_classes: tuple[str, ...] = ("pole",)  # fused and voted, never a confirmed object (not a paper class)
     confusable: tuple[tuple[str, ...], ...] = (("tree", "traffic sign", "traffic light", "pole"),)  # may associate
-    cross_class_overlap: float = 0.4  # different classes of one group link when this much of the smaller box is shared ...
+    cross_class_overlap: float = 0.5  # different classes link only when this much of the smaller box is shared
     link_distance_m: tuple[tuple[str, float], ...] = (("tree", 1.0), ("traffic sign", 1.0), ("traffic light", 1.0),
                                                      ("pole", 1.5))  # same class: ground-plane centres this close link
     link_gap_m: tuple[tuple[str, float], ...] = ()  # same class: footprints this close link (off: docs/RESULTS.md)
-    cross_class_distance_m: float = 0.5  # ... or their centres are this close
     # -- evidence before an object is believed --
     min_keyframes: int = 2  # confirmed only when observed from at least this many keyframes ...
     min_existence: float = 0.7  # ... and its existence score (noisy-or of each keyframe's best score) reaches this
