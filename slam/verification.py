@@ -61,7 +61,10 @@ def verify_loop(target: PreparedScan, source: PreparedScan, T_target_source_init
     # Each stage stops after its own number of iterations: GICP stops as soon as it converges, so a match that
     # converges within the limit gets bit-for-bit the result it would get with more.
     base = RegistrationConfig(voxel_size=config.scan_voxel, num_threads=config.verify_threads)
-    coarse = register(target, source, T_target_source_init,
+    # The coarse stage only has to bring the scans within the fine stage's reach: a sparser source does (its
+    # fitness is still that of the full scan, the criterion the coarse-fitness bound was measured with).
+    coarse_source = source.coarser(config.verify_coarse_voxel) if config.verify_coarse_voxel > config.scan_voxel else source
+    coarse = register(target, coarse_source, T_target_source_init,
                       replace(base, max_correspondence_distance=config.verify_coarse_corr,
                               max_iterations=min(config.verify_max_iterations, config.verify_coarse_max_iterations)),
                       None)  # its fitness only when it converged

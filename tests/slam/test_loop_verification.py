@@ -197,3 +197,39 @@ def test_the_stage_iteration_limits_keep_every_match_that_converges_within_them(
     assert any(v.reason == "not converged" and o.reason != "not converged" for v, o in zip(with_limits, oracle))
     one = SlamConfig(verify_coarse_max_iterations=1, verify_fine_max_iterations=1)
     assert any(o.accepted and not _verify(sim_keyframes, a, b, one).accepted for (a, b), o in zip(chosen, oracle))
+
+
+def test_a_sparser_coarse_source_accepts_the_same_pairs_at_the_same_transforms(sim_keyframes, monkeypatch):
+    """``verify_coarse_voxel`` (1 m) aligns a sparser copy of the source in the coarse stage. Oracle: the coarse stage
+    on the full scan (``verify_coarse_voxel=0``): the same pairs are accepted, at transforms within 1 mm / 0.01 deg
+    (the fine stage on the full scans decides both); the copy is sparser, built once, and what the coarse stage
+    aligns (the fine stage the full scan)."""
+    import slam.verification as verification
+
+    sources = []
+    register = verification.register
+    monkeypatch.setattr(verification, "register",
+                        lambda t, s, *a: sources.append((a[1].max_correspondence_distance, len(s))) or register(t, s, *a))
+    rng = np.random.default_rng(4)
+    near = _pairs(sim_keyframes, 0.0, 2.0)
+    mid = _pairs(sim_keyframes, 3.0, 10.0)
+    far = _pairs(sim_keyframes, 60.0, 1e9)
+    chosen = [near[i] for i in rng.choice(len(near), 6, replace=False)] + \
+        [mid[i] for i in rng.choice(len(mid), 8, replace=False)] + [far[i] for i in rng.choice(len(far), 6, replace=False)]
+    sparse, full = SlamConfig(), SlamConfig(verify_coarse_voxel=0.0)
+    assert sparse.verify_coarse_voxel > sparse.scan_voxel
+    with_sparse = [_verify(sim_keyframes, a, b, sparse) for a, b in chosen]
+    oracle = [_verify(sim_keyframes, a, b, full) for a, b in chosen]
+    assert [v.accepted for v in with_sparse] == [v.accepted for v in oracle]
+    assert sum(v.accepted for v in oracle) >= 3
+    for v, o in zip(with_sparse, oracle):
+        if o.accepted:
+            t_err, r_err = pose_error(o.T_target_source, v.T_target_source)
+            assert t_err < 1e-3 and np.degrees(r_err) < 0.01
+    recs = _by_key(sim_keyframes)
+    scan = prepare_for_matching(recs[chosen[0][1]].points(), labels_of(recs[chosen[0][1]]), sparse)
+    assert len(scan.coarser(1.0)) < len(scan) / 2 and scan.coarser(1.0) is scan.coarser(1.0)
+    sources.clear()
+    target = prepare_for_matching(recs[chosen[0][0]].points(), labels_of(recs[chosen[0][0]]), sparse)
+    assert verify_loop(target, scan, with_sparse[0].T_target_source, sparse).accepted
+    assert sources == [(sparse.verify_coarse_corr, len(scan.coarser(1.0))), (sparse.verify_fine_corr, len(scan))]

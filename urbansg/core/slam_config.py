@@ -30,6 +30,7 @@ class SlamConfig(BaseModel):
     # -- verification (small_gicp GICP) -------------------------------------------------------
     scan_voxel: float = Field(0.5, description="voxel size (m) of scans prepared for verification")
     verify_coarse_corr: float = Field(10.0, description="max correspondence (m) of the first GICP stage")
+    verify_coarse_voxel: float = Field(1.0, description="the coarse stage aligns the source scan downsampled to this voxel (m) (0: the scan_voxel scan); the fine stage uses the full scan")
     verify_fine_corr: float = Field(1.0, description="max correspondence (m) of the refining GICP stage")
     verify_max_fitness: float = Field(0.7, description="accept when the mean squared residual within 5 m <= this")
     verify_fitness_gate: float = Field(5.0, description="residual gate (m) of the fitness score")

@@ -28,7 +28,7 @@ class PreparedScan:
 
     cloud: small_gicp.PointCloud
     tree: small_gicp.KdTree
-    _voxel_maps: dict = field(default_factory=dict, compare=False, repr=False)  # leaf size -> GaussianVoxelMap
+    _voxel_maps: dict = field(default_factory=dict, compare=False, repr=False)  # leaf size -> GaussianVoxelMap, coarser copies
 
     def voxel_map(self, leaf_size: float) -> small_gicp.GaussianVoxelMap:
         """The scan as a Gaussian voxel map (VGICP target), built once per leaf size."""
@@ -37,6 +37,16 @@ class PreparedScan:
             voxels.insert(self.cloud)
             self._voxel_maps[leaf_size] = voxels
         return self._voxel_maps[leaf_size]
+
+    def coarser(self, voxel_size: float, num_neighbors: int = 10) -> "PreparedScan":
+        """The scan downsampled again to ``voxel_size`` (covariances and k-d tree of its own), built once per size:
+        a cheaper source for a first, wide alignment."""
+        key = ("coarser", voxel_size, num_neighbors)
+        if key not in self._voxel_maps:
+            cloud, tree = small_gicp.preprocess_points(self.points, downsampling_resolution=voxel_size,
+                                                       num_neighbors=num_neighbors, num_threads=1)
+            self._voxel_maps[key] = PreparedScan(cloud, tree)
+        return self._voxel_maps[key]
 
     @property
     def points(self) -> np.ndarray:
