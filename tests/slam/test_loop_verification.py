@@ -41,6 +41,33 @@ def _pairs(sim, lo, hi, other_agent=True):
     return out
 
 
+def _near_mid_far_pairs(sim_keyframes, seed: int, n_mid: int, n_far: int = 8) -> list:
+    """6 pairs under 2 m apart, ``n_mid`` at 3-10 m and ``n_far`` over 60 m (true and false candidates), drawn with
+    ``seed``."""
+    rng = np.random.default_rng(seed)
+    near, mid, far = (_pairs(sim_keyframes, lo, hi) for lo, hi in ((0.0, 2.0), (3.0, 10.0), (60.0, 1e9)))
+    return [near[i] for i in rng.choice(len(near), 6, replace=False)] + \
+        [mid[i] for i in rng.choice(len(mid), n_mid, replace=False)] + \
+        [far[i] for i in rng.choice(len(far), n_far, replace=False)]
+
+
+def _same_decisions(sim_keyframes, chosen, config, oracle_config, exact: bool = True) -> tuple[list, list]:
+    """Verify ``chosen`` with both configs; assert the same pairs are accepted (at least 3), at bit-for-bit the same
+    transforms and fitness (``exact``) or within 1 mm / 0.01 deg; returns both lists of results."""
+    results = [_verify(sim_keyframes, a, b, config) for a, b in chosen]
+    oracle = [_verify(sim_keyframes, a, b, oracle_config) for a, b in chosen]
+    assert [v.accepted for v in results] == [v.accepted for v in oracle]
+    assert sum(v.accepted for v in oracle) >= 3
+    for v, o in zip(results, oracle):
+        if o.accepted and exact:
+            np.testing.assert_array_equal(v.T_target_source, o.T_target_source)
+            assert v.fitness == o.fitness
+        elif o.accepted:
+            t_err, r_err = pose_error(o.T_target_source, v.T_target_source)
+            assert t_err < 1e-3 and np.degrees(r_err) < 0.01
+    return results, oracle
+
+
 def test_the_same_place_seen_by_two_agents_is_accepted_with_the_true_transform(sim_keyframes):
     a, b = _pairs(sim_keyframes, 0.0, 1.5)[0]
     verdict = _verify(sim_keyframes, a, b)
@@ -148,22 +175,10 @@ def test_the_coarse_fitness_bound_refuses_only_what_the_fine_stage_would_refuse(
     and far ones (refused) - accepts exactly the same pairs with bit-for-bit the same transforms; the bound is
     exercised (some pairs are refused by it) and it is what this test checks (a bound of 0.5x refuses a pair the
     full verification accepts)."""
-    rng = np.random.default_rng(2)
-    near = _pairs(sim_keyframes, 0.0, 2.0)
-    mid = _pairs(sim_keyframes, 3.0, 10.0)
-    far = _pairs(sim_keyframes, 60.0, 1e9)
-    chosen = [near[i] for i in rng.choice(len(near), 6, replace=False)] + \
-        [mid[i] for i in rng.choice(len(mid), 6, replace=False)] + [far[i] for i in rng.choice(len(far), 8, replace=False)]
+    chosen = _near_mid_far_pairs(sim_keyframes, seed=2, n_mid=6)
     bounded, full = SlamConfig(), SlamConfig(verify_coarse_fitness_factor=0.0)
     assert bounded.verify_coarse_fitness_factor > 0
-    with_bound = [_verify(sim_keyframes, a, b, bounded) for a, b in chosen]
-    oracle = [_verify(sim_keyframes, a, b, full) for a, b in chosen]
-    assert [v.accepted for v in with_bound] == [v.accepted for v in oracle]
-    assert sum(v.accepted for v in oracle) >= 3
-    for v, o in zip(with_bound, oracle):
-        if o.accepted:
-            np.testing.assert_array_equal(v.T_target_source, o.T_target_source)
-            assert v.fitness == o.fitness
+    with_bound, oracle = _same_decisions(sim_keyframes, chosen, bounded, full)
     skipped = [v for v in with_bound if v.reason.startswith("coarse fitness")]
     assert skipped and all(not o.accepted for v, o in zip(with_bound, oracle) if v.reason.startswith("coarse fitness"))
     too_tight = SlamConfig(verify_coarse_fitness_factor=0.5)
@@ -177,23 +192,10 @@ def test_the_stage_iteration_limits_keep_every_match_that_converges_within_them(
     accepted with 20 is accepted with the limits at bit-for-bit the same transform and fitness, and nothing new is
     accepted; the limit is exercised (some candidate runs out of coarse iterations), and one iteration per stage
     would refuse a pair that 20 accept (the comparison can fail)."""
-    rng = np.random.default_rng(3)
-    near = _pairs(sim_keyframes, 0.0, 2.0)
-    mid = _pairs(sim_keyframes, 3.0, 10.0)
-    far = _pairs(sim_keyframes, 60.0, 1e9)
-    chosen = [near[i] for i in rng.choice(len(near), 6, replace=False)] + \
-        [mid[i] for i in rng.choice(len(mid), 8, replace=False)] + [far[i] for i in rng.choice(len(far), 8, replace=False)]
+    chosen = _near_mid_far_pairs(sim_keyframes, seed=3, n_mid=8)
     limited = SlamConfig()
     assert limited.verify_coarse_max_iterations < limited.verify_max_iterations
-    twenty = SlamConfig(**TWENTY_ITERATIONS)
-    with_limits = [_verify(sim_keyframes, a, b, limited) for a, b in chosen]
-    oracle = [_verify(sim_keyframes, a, b, twenty) for a, b in chosen]
-    assert [v.accepted for v in with_limits] == [v.accepted for v in oracle]
-    assert sum(v.accepted for v in oracle) >= 3
-    for v, o in zip(with_limits, oracle):
-        if o.accepted:
-            np.testing.assert_array_equal(v.T_target_source, o.T_target_source)
-            assert v.fitness == o.fitness
+    with_limits, oracle = _same_decisions(sim_keyframes, chosen, limited, SlamConfig(**TWENTY_ITERATIONS))
     assert any(v.reason == "not converged" and o.reason != "not converged" for v, o in zip(with_limits, oracle))
     one = SlamConfig(verify_coarse_max_iterations=1, verify_fine_max_iterations=1)
     assert any(o.accepted and not _verify(sim_keyframes, a, b, one).accepted for (a, b), o in zip(chosen, oracle))
@@ -210,22 +212,10 @@ def test_a_sparser_coarse_source_accepts_the_same_pairs_at_the_same_transforms(s
     register = verification.register
     monkeypatch.setattr(verification, "register",
                         lambda t, s, *a: sources.append((a[1].max_correspondence_distance, len(s))) or register(t, s, *a))
-    rng = np.random.default_rng(4)
-    near = _pairs(sim_keyframes, 0.0, 2.0)
-    mid = _pairs(sim_keyframes, 3.0, 10.0)
-    far = _pairs(sim_keyframes, 60.0, 1e9)
-    chosen = [near[i] for i in rng.choice(len(near), 6, replace=False)] + \
-        [mid[i] for i in rng.choice(len(mid), 8, replace=False)] + [far[i] for i in rng.choice(len(far), 6, replace=False)]
+    chosen = _near_mid_far_pairs(sim_keyframes, seed=4, n_mid=8, n_far=6)
     sparse, full = SlamConfig(), SlamConfig(verify_coarse_voxel=0.0)
     assert sparse.verify_coarse_voxel > sparse.scan_voxel
-    with_sparse = [_verify(sim_keyframes, a, b, sparse) for a, b in chosen]
-    oracle = [_verify(sim_keyframes, a, b, full) for a, b in chosen]
-    assert [v.accepted for v in with_sparse] == [v.accepted for v in oracle]
-    assert sum(v.accepted for v in oracle) >= 3
-    for v, o in zip(with_sparse, oracle):
-        if o.accepted:
-            t_err, r_err = pose_error(o.T_target_source, v.T_target_source)
-            assert t_err < 1e-3 and np.degrees(r_err) < 0.01
+    with_sparse, _ = _same_decisions(sim_keyframes, chosen, sparse, full, exact=False)
     recs = _by_key(sim_keyframes)
     scan = prepare_for_matching(recs[chosen[0][1]].points(), labels_of(recs[chosen[0][1]]), sparse)
     assert len(scan.coarser(1.0)) < len(scan) / 2 and scan.coarser(1.0) is scan.coarser(1.0)
