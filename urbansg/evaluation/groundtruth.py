@@ -114,7 +114,8 @@ def visible_objects(caster, objects, sensor_xyz: np.ndarray, max_range_m: float 
 def turned_junctions(junctions: np.ndarray, trajectories_xy: dict, radius_m: float = 25.0,
                      min_turn_deg: float = 45.0, pass_m: float = 15.0) -> tuple[np.ndarray, np.ndarray]:
     """(indices of junctions some agent passed within ``pass_m``, indices where one turned by more than
-    ``min_turn_deg`` between entering and leaving the ``radius_m`` disc around it)."""
+    ``min_turn_deg`` between entering and leaving the ``radius_m`` disc around it, on any of its visits: a drive
+    that starts at a junction straight ahead and later comes back to turn there has turned there)."""
     passed, turned = set(), set()
     for xy in trajectories_xy.values():
         xy = np.asarray(xy, float)
@@ -125,23 +126,24 @@ def turned_junctions(junctions: np.ndarray, trajectories_xy: dict, radius_m: flo
             if d.min() > pass_m:
                 continue
             passed.add(j)
-            inside = np.flatnonzero(d <= radius_m)
-            # the visit around the closest approach: a contiguous run of samples inside the disc
-            k = int(np.argmin(d))
-            a = k
-            while a - 1 >= 0 and d[a - 1] <= radius_m:
-                a -= 1
-            b = k
-            while b + 1 < len(d) and d[b + 1] <= radius_m:
-                b += 1
-            if len(inside) == 0 or a < 1 or b + 1 >= len(xy):
-                continue  # the drive starts or ends inside: no entry or exit heading
-            h_in = np.arctan2(*(xy[a] - xy[a - 1])[::-1])
-            h_out = np.arctan2(*(xy[b + 1] - xy[b])[::-1])
-            turn = abs((h_out - h_in + np.pi) % (2 * np.pi) - np.pi)
-            if np.degrees(turn) > min_turn_deg:
-                turned.add(j)
+            if j in turned:
+                continue
+            for a, b in _visits(d, radius_m, pass_m):
+                if a < 1 or b + 1 >= len(xy):
+                    continue  # the drive starts or ends inside: no entry or exit heading
+                h_in = np.arctan2(*(xy[a] - xy[a - 1])[::-1])
+                h_out = np.arctan2(*(xy[b + 1] - xy[b])[::-1])
+                if np.degrees(abs((h_out - h_in + np.pi) % (2 * np.pi) - np.pi)) > min_turn_deg:
+                    turned.add(j)
+                    break
     return np.array(sorted(passed), int), np.array(sorted(turned), int)
+
+
+def _visits(d: np.ndarray, radius_m: float, pass_m: float) -> list[tuple[int, int]]:
+    """(first, last) sample of each contiguous run inside the ``radius_m`` disc that comes within ``pass_m``."""
+    inside = np.flatnonzero(d <= radius_m)
+    runs = np.split(inside, np.flatnonzero(np.diff(inside) > 1) + 1) if len(inside) else []
+    return [(int(r[0]), int(r[-1])) for r in runs if d[r].min() <= pass_m]
 
 
 def build_ground_truth(sim, keyframe_stamps: dict, agent_index: dict, seen_by_agent: dict | None = None,

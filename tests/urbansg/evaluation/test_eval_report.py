@@ -178,6 +178,21 @@ def test_turned_junctions_independent_of_sampling():
     assert list(passed) == [0] and list(turned) == [0]  # (50, 0) lies 50 m off the turning path
 
 
+def test_turned_junctions_on_a_later_visit():
+    """A drive that starts at a junction going straight and comes back later to turn there has turned there;
+    one that only passes it straight twice has not."""
+    leg = lambda a, b, n: np.column_stack([np.linspace(a[0], b[0], n), np.linspace(a[1], b[1], n)])
+    ring = [(0, 0), (0, 100), (100, 100), (100, 0), (0, 0)]  # a square block, back to its start corner
+    back_and_turn = np.vstack([leg(ring[i], ring[i + 1], 101)[1 if i else 0:] for i in range(4)]
+                              + [leg((0, 0), (0, -100), 101)[1:]])  # ... arrives westward, leaves south
+    back_straight = np.vstack([leg(ring[i], ring[i + 1], 101)[1 if i else 0:] for i in range(4)]
+                              + [leg((0, 0), (-100, 0), 101)[1:]])  # ... arrives and leaves westward
+    junctions = np.array([[0.0, 0.0]])
+    assert list(turned_junctions(junctions, {"t": back_and_turn})[1]) == [0]
+    assert list(turned_junctions(junctions, {"s": back_straight})[1]) == []
+    assert list(turned_junctions(junctions, {"s": back_straight})[0]) == [0]
+
+
 def test_merge_and_split_judgement_hand_cases():
     assert majority_instance([5, 5, 7]) == 5 and majority_instance([]) is None
     assert majority_instance([None, None, 3]) is None
