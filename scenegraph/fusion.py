@@ -11,7 +11,12 @@ the overlap is >= ``cross_class_overlap`` of the smaller box (boxes in the world
 A-B and B-C linked make one object even if A and C do not). Per object: class = score-weighted vote; box =
 box of all members' world points (``box_from_world_points``; without points ``fuse_boxes``, medians);
 existence = noisy-or of each keyframe's best score; confirmed = output class, >= ``min_keyframes``
-keyframes, existence >= ``min_existence``, and a footprint the class allows. Unconfirmed objects are kept.
+keyframes, existence >= ``min_existence``, a footprint the class allows, and negative evidence: its keyframes are at
+least ``min_detection_ratio`` of the keyframes that could have seen it (``scenegraph.looks``: same map, within
+``look_distance_m`` of its centre or nearer than the nearest keyframe that saw it, in a bearing its agent's cameras
+cover; its own keyframes always count). A false
+detection that one view in ten repeats gathers views as agents are added, but not the ratio. Unconfirmed objects
+are kept.
 
 Incremental: a spatial hash grid (cells of ``grid_cell_m`` in x-y, per class) gives overlap candidates.
 When keyframes move, only their observations are re-placed, and only the components that contained
@@ -33,6 +38,7 @@ from scenegraph.boxes import (GroundBox, box_from_world_points, box_in_world, fo
                               overlap_ratio, rectangle_heading)
 from urbansg.core.scenegraph_config import FusionParams
 from scenegraph.identity import FusedObject, FusionDiff, resolve_identities
+from scenegraph.looks import LookIndex
 from urbansg.core.errors import ValidationError
 
 
@@ -89,6 +95,11 @@ class FusionState:
         self._object_of: dict[Hashable, int] = {}
         self._objects: dict[int, FusedObject] = {}
         self._next_id = [first_object_id]
+        # negative evidence: keyframe places, and objects by place (a keyframe that moves changes their looks)
+        self._looks = LookIndex(params.look_distance_m, params.bearing_sectors) if params.min_detection_ratio > 0 else None
+        self._object_cells: dict[tuple, set] = defaultdict(set)  # grid cell -> objects whose look disc touches it
+        self._object_disc: dict[int, tuple] = {}  # object -> (cells, centre x, y, look radius)
+        self._stale: set[int] = set()  # objects whose looks changed since their evidence was computed
 
     # -- queries -------------------------------------------------------------------------------
     @property
@@ -111,6 +122,7 @@ class FusionState:
             if self._by_keyframe.get(key):
                 raise ValidationError(f"poses[{key!r}]", "keyframe has observations; use apply_poses")
             self._poses[key] = _check_pose(key, T)
+            self._keyframe_placed(key)
 
     def add_observations(self, observations: Iterable[StaticObservation],
                          poses: Mapping[Hashable, np.ndarray] | None = None) -> FusionDiff:
@@ -120,6 +132,7 @@ class FusionState:
             if key in self._poses and self._by_keyframe.get(key) and not np.array_equal(self._poses[key], T):
                 raise ValidationError(f"poses[{key!r}]", "keyframe already placed; move it with apply_poses")
             self._poses[key] = _check_pose(key, T)
+            self._keyframe_placed(key)
         fresh, ignored = [], 0
         for i, ob in enumerate(observations):
             if ob.label not in self._accepted:
@@ -136,9 +149,10 @@ class FusionState:
             self._obs[ob.obs_id] = ob
             self._by_keyframe[ob.keyframe].add(ob.obs_id)
             self._adj[ob.obs_id] = set()
+        self._sightings(fresh, add=True)
         stats = _Stats(extra={"ignored_observations": ignored})
         touched = self._place([ob.obs_id for ob in fresh], stats)
-        return self._recompute(touched, set(), stats, cause="observations")
+        return self._recompute(touched | self._take_stale(), set(), stats, cause="observations")
 
     def assign_maps(self, maps: Mapping[Hashable, Hashable]) -> None:
         """The map of keyframes that have no observations yet (no diff: nothing moves)."""
@@ -146,6 +160,7 @@ class FusionState:
             if self._by_keyframe.get(key) and self._map_of.get(key) != m:
                 raise ValidationError(f"maps[{key!r}]", "keyframe has observations; use apply_poses")
             self._map_of[key] = m
+            self._keyframe_placed(key)
 
     def apply_poses(self, changed: Mapping[Hashable, np.ndarray],
                     maps: Mapping[Hashable, Hashable] | None = None) -> FusionDiff:
@@ -163,23 +178,70 @@ class FusionState:
             if self._map_of.get(key) != m:
                 self._map_of[key] = m
                 moved_keys.append(key)
+        for key in dict.fromkeys(moved_keys):
+            self._keyframe_placed(key)
         moved = [o for key in dict.fromkeys(moved_keys) for o in self._by_keyframe.get(key, ())]
         stats = _Stats(moved_observations=len(moved))
         former = self._unplace(moved)
         touched = self._place(moved, stats) | former
-        return self._recompute(touched, set(), stats, cause="poses")
+        return self._recompute(touched | self._take_stale(), set(), stats, cause="poses")
 
     def remove_observations(self, obs_ids: Iterable[Hashable]) -> FusionDiff:
         gone = [o for o in obs_ids if o in self._obs]
         former = self._unplace(gone)
+        self._sightings([self._obs[o] for o in gone], add=False)
         for o in gone:
             ob = self._obs.pop(o)
             self._by_keyframe[ob.keyframe].discard(o)
             del self._adj[o], self._world[o]
             self._world_points.pop(o, None)
-        return self._recompute(former | set(gone), set(gone), _Stats(), cause="removal")
+        return self._recompute(former | set(gone) | self._take_stale(), set(gone), _Stats(), cause="removal")
 
     # -- internals -----------------------------------------------------------------------------
+    def _keyframe_placed(self, key: Hashable) -> None:
+        """A keyframe got a pose or map: the objects near where it was and where it is now have other looks."""
+        if self._looks is None or key not in self._poses:
+            return
+        for map_id, x, y in self._looks.place(key, self._poses[key], self._map_of.get(key)):
+            for oid in self._object_cells.get(self._looks.cell(map_id, x, y), ()):
+                _, cx, cy, r = self._object_disc[oid]
+                if math.hypot(cx - x, cy - y) <= r:
+                    self._stale.add(oid)
+
+    def _sightings(self, observations: list, add: bool) -> None:
+        """Bearing coverage of the observations' agents; when it changes, every object's looks may change."""
+        if self._looks is None:
+            return
+        by_keyframe: dict = defaultdict(list)
+        for ob in observations:
+            by_keyframe[ob.keyframe].append(ob.box.center)
+        verb = self._looks.add_sightings if add else self._looks.remove_sightings
+        if any([verb(key, centres) for key, centres in sorted(by_keyframe.items(), key=lambda kv: repr(kv[0]))]):
+            self._stale |= set(self._objects)
+
+    def _take_stale(self) -> set:
+        """The observations of stale objects (recomputed with what a change touched), and no stale objects left."""
+        members = {o for oid in self._stale if oid in self._objects for o in self._objects[oid].members}
+        self._stale = set()
+        return members
+
+    def _index_objects(self, removed_ids, current) -> None:
+        """Objects by the grid cells their look disc touches (a keyframe placed there changes their looks)."""
+        for oid in removed_ids:
+            for cell in self._object_disc.pop(oid, ((),))[0]:
+                self._object_cells[cell].discard(oid)
+                if not self._object_cells[cell]:
+                    del self._object_cells[cell]
+        if self._looks is None:
+            return
+        for obj in current:
+            keyframes = {self._obs[o].keyframe for o in obj.members}
+            c, r = obj.box.center, self._look_radius(keyframes, obj.box)
+            cells = self._looks.cells_within(self._map_of.get(next(iter(keyframes))), c[0], c[1], r)
+            self._object_disc[obj.object_id] = (cells, c[0], c[1], r)
+            for cell in cells:
+                self._object_cells[cell].add(obj.object_id)
+
     def _cells_of(self, label: str, g: GroundBox, map_id: Hashable) -> list[tuple]:
         """Grid cells per map and association group; covering radius + half the group's longest link distance or
         gap, so two observations whose centres (or footprints) are within it always share a cell."""
@@ -282,6 +344,7 @@ class FusionState:
             self._objects[obj.object_id] = obj
             for o in obj.members:
                 self._object_of[o] = obj.object_id
+        self._index_objects(old_ids, diff.current)
         diagnostics = {"cause": cause, "overlap_tests": stats.overlap_tests,
                        "moved_observations": stats.moved_observations,
                        "recomputed_observations": stats.recomputed_observations,
@@ -316,7 +379,8 @@ class FusionState:
         """Existence score = 1 - prod over keyframes of (1 - best score in that keyframe) (independent
         detections; repeated detections in one keyframe are not independent evidence); confirmed when the
         voted class is an output class, seen from >= min_keyframes keyframes, existence >= min_existence, and the
-        fused footprint is not longer than the class allows (``max_footprint_m``: a wall is not a tree)."""
+        fused footprint is not longer, nor thinner, than the class allows (``max_footprint_m``, ``min_footprint_m``: a
+        wall is not a tree), and enough of the keyframes that could have seen it did (``min_detection_ratio``)."""
         best: dict = {}
         for o in members:
             ob = self._obs[o]
@@ -327,11 +391,28 @@ class FusionState:
         existence = 1.0 - miss
         label = self._label_of(members)
         box = self._geometry_of[members] if members in self._geometry_of else self._geometry(members)
-        plausible = max(box.size[:2]) <= self.params.max_footprint(label)
+        sides = box.size[:2]
+        plausible = self.params.min_footprint(label) <= min(sides) and max(sides) <= self.params.max_footprint(label)
         confirmed = (label in self.params.classes and len(best) >= self.params.min_keyframes
-                     and existence >= self.params.min_existence and plausible)
+                     and existence >= self.params.min_existence and plausible
+                     and self._detection_ratio(set(best), box) >= self.params.min_detection_ratio)
         return {"confirmed": confirmed, "existence": round(existence, 6),
                 "votes": tuple((c, round(w, 6)) for c, w in self._votes(members).items())}
+
+    def _look_radius(self, keyframes: set, box: GroundBox) -> float:
+        """``look_distance_m``, or the distance of the nearest keyframe that saw the object when that is farther: a
+        keyframe nearer than one that saw it could have seen it too."""
+        c = box.center
+        nearest = min(math.hypot(self._poses[k][0, 3] - c[0], self._poses[k][1, 3] - c[1]) for k in keyframes)
+        return max(self.params.look_distance_m, nearest)
+
+    def _detection_ratio(self, keyframes: set, box: GroundBox) -> float:
+        """Keyframes that saw the object / keyframes that could have (its own and those that look at its centre)."""
+        if self._looks is None or not keyframes:
+            return 1.0
+        map_id = self._map_of.get(next(iter(keyframes)))
+        looks = self._looks.looking(map_id, box.center, self._look_radius(keyframes, box))
+        return len(keyframes) / len(keyframes | looks)
 
     def _keyframes_of(self, members: frozenset) -> int:
         return len({self._obs[o].keyframe for o in members})

@@ -55,6 +55,10 @@ class FusionParams:
     min_existence: float = 0.7  # ... and its existence score (noisy-or of each keyframe's best score) reaches this
     max_footprint_m: tuple[tuple[str, float], ...] = (("tree", 7.0), ("traffic sign", 2.0), ("traffic light", 2.0),
                                                       ("pole", 2.0))  # a longer fused footprint side: not this class
+    min_footprint_m: tuple[tuple[str, float], ...] = (("tree", 0.3),)  # a thinner footprint: not this class
+    min_detection_ratio: float = 0.3  # ... and its keyframes are this share of those that could have seen it (0: off)
+    look_distance_m: float = 15.0  # a keyframe this close (ground plane, same map) could have seen it ...
+    bearing_sectors: int = 24  # ... if the bearing's sector is one where its agent has made some observation
     # -- boxes from all observed points --
     box_from_points: bool = True  # object box = minimum-area box of every member's points (world frame)
     max_points_per_observation: int = 400  # evenly thinned beyond this (memory; the box barely changes)
@@ -73,6 +77,9 @@ class FusionParams:
 
     def max_footprint(self, cls: str) -> float:
         return dict(self.max_footprint_m).get(cls, float("inf"))
+
+    def min_footprint(self, cls: str) -> float:
+        return dict(self.min_footprint_m).get(cls, 0.0)
 
     def link_distance(self, cls: str) -> float:
         return dict(self.link_distance_m).get(cls, 0.0)
