@@ -24,6 +24,7 @@ from agent.preprocess import PreprocessedScan, preprocess
 from agent.projection import ObjectObservation, observe, project_cloud, transformed
 from agent.sink import DynamicSighting, Sink
 from agent.tracking import ByteTracker, rotation_homography
+from agent.tracks3d import Sighting2D, Tracker3D
 from agent.vocabulary import Role, role_of, semantic_class_of
 from urbansg.sources.base import Frame
 from urbansg.core.geometry import inverse
@@ -76,6 +77,7 @@ class AgentPipeline:
         self.odometry = LidarOdometry(self.config.odometry, self.config.preprocess.voxel_size_m)
         self.selector = KeyframeSelector(self.config.keyframes)
         self.trackers: dict[str, ByteTracker] = {}
+        self.tracker3d = Tracker3D(self.config.tracks3d) if self.config.tracks3d.enabled else None
         self._T_odom_tracked: dict[str, np.ndarray] = {}  # camera -> pose of its tracker's last update
         self._keyframe: tuple[int, np.ndarray] | None = None  # (seq, T_odom_keyframe)
         self._next_batch = 0
@@ -112,7 +114,7 @@ class AgentPipeline:
             seen = self._see(frame, scan)
         static, dynamic = (), ()
         if seen is not None:
-            dynamic = self._track(seen, odo.T_odom_lidar)
+            dynamic = self._track(seen, odo.T_odom_lidar, frame.stamp)
             if is_keyframe or not self.config.perception.static_on_keyframes_only:
                 static = self._static(seen, scan)
         seq = self._emit_keyframe(frame, scan, odo.T_odom_lidar, static + dynamic) if is_keyframe else None
@@ -138,9 +140,9 @@ class AgentPipeline:
             cameras.append((camera, detections, projection, movers))
         return _Seen(tuple(cameras), time.perf_counter() - t0, time.thread_time() - c0)
 
-    def _track(self, seen: _Seen, T_odom_lidar: np.ndarray) -> tuple[ObjectObservation, ...]:
+    def _track(self, seen: _Seen, T_odom_lidar: np.ndarray, stamp: float) -> tuple[ObjectObservation, ...]:
         """Per-camera tracking of the dynamic detections, with the camera's rotation since the tracker's
-        last update compensated (from the odometry)."""
+        last update compensated (from the odometry), then one 3-D track per object across cameras."""
         dynamic = []
         for camera, detections, _, movers in seen.cameras:
             tracker = self.trackers.setdefault(camera.camera_id, ByteTracker(self.config.tracking))
@@ -156,7 +158,17 @@ class AgentPipeline:
                 obs = movers[order[tracked.index]]
                 if obs is not None:
                     dynamic.append(replace(obs, track_id=tracked.track_id))
-        return tuple(dynamic)
+        return self._track3d(dynamic, T_odom_lidar, stamp)
+
+    def _track3d(self, dynamic: list, T_odom_lidar: np.ndarray, stamp: float) -> tuple[ObjectObservation, ...]:
+        """The 2-D tracks of all cameras bound to 3-D tracks (agent.tracks3d), sent under one camera id."""
+        if self.tracker3d is None or not dynamic:
+            return tuple(dynamic)
+        sightings = [Sighting2D(o.camera_id, int(o.track_id), o.kind or o.label,
+                                T_odom_lidar[:3, :3] @ np.asarray(o.center, float) + T_odom_lidar[:3, 3]) for o in dynamic]
+        ids = self.tracker3d.update(stamp, sightings)
+        camera = self.config.tracks3d.camera_id
+        return tuple(replace(o, track_id=t, camera_id=camera) for o, t in zip(dynamic, ids) if t is not None)
 
     def _static(self, seen: _Seen, scan: PreprocessedScan) -> tuple[ObjectObservation, ...]:
         static = []

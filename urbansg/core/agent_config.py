@@ -79,6 +79,17 @@ class TrackingConfig(BaseModel):
     min_hits: int = Field(2, description="detections before a track is reported")
 
 
+class Tracking3DConfig(BaseModel):
+    enabled: bool = Field(True, description="one 3-D track per object across cameras and 2-D identity switches (agent/tracks3d.py); false: the 2-D tracks are sent")
+    gate_m: float = Field(2.5, description="an unbound 2-D track joins a 3-D track of its class predicted this close (ground plane)")
+    rebind_m: float = Field(5.0, description="a bound 2-D track farther than this from its 3-D track's prediction ...")
+    max_speed_mps: float = Field(15.0, description="... plus this speed times the time since the 3-D track's last update is bound anew")
+    max_age_s: float = Field(2.0, description="a 3-D track not seen for this long ends")
+    min_hits: int = Field(2, description="a 3-D track is sent from its n-th frame with a sighting on")
+    velocity_window_s: float = Field(1.0, description="a 3-D track's velocity: least-squares slope of its positions over this long")
+    camera_id: str = Field("3d", description="the camera id sent with 3-D tracks (the server keys a track by agent, camera and id)")
+
+
 class PerceptionConfig(BaseModel):
     prompts: list[str] = Field(default_factory=lambda: ["car", "cyclist", "pedestrian", "tree", "pole", "traffic sign",
                                                          "traffic light"], description="open-vocabulary text prompts")
@@ -98,6 +109,7 @@ class AgentConfig(BaseModel):
     keyframes: KeyframeConfig = KeyframeConfig()
     projection: ProjectionConfig = ProjectionConfig()
     tracking: TrackingConfig = TrackingConfig()
+    tracks3d: Tracking3DConfig = Tracking3DConfig()
     perception: PerceptionConfig = PerceptionConfig()
 
 
