@@ -14,9 +14,8 @@ existence = noisy-or of each keyframe's best score; confirmed = output class, >=
 keyframes, existence >= ``min_existence``, a footprint the class allows, and negative evidence: its keyframes are at
 least ``min_detection_ratio`` of the keyframes that could have seen it (``scenegraph.looks``: same map, within
 ``look_distance_m`` of its centre or nearer than the nearest keyframe that saw it, in a bearing its agent's cameras
-cover; its own keyframes always count). A false
-detection that one view in ten repeats gathers views as agents are added, but not the ratio. Unconfirmed objects
-are kept.
+cover; its own keyframes always count). A false detection that one view in ten repeats gathers views as agents are
+added, but not the ratio. Unconfirmed objects are kept.
 
 Incremental: a spatial hash grid (cells of ``grid_cell_m`` in x-y, per class) gives overlap candidates.
 When keyframes move, only their observations are re-placed, and only the components that contained
@@ -216,7 +215,8 @@ class FusionState:
         for ob in observations:
             by_keyframe[ob.keyframe].append(ob.box.center)
         verb = self._looks.add_sightings if add else self._looks.remove_sightings
-        if any([verb(key, centres) for key, centres in sorted(by_keyframe.items(), key=lambda kv: repr(kv[0]))]):
+        changed = [verb(key, centres) for key, centres in by_keyframe.items()]  # every keyframe counted, then any
+        if any(changed):
             self._stale |= set(self._objects)
 
     def _take_stale(self) -> set:
