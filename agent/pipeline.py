@@ -27,7 +27,7 @@ from agent.tracking import ByteTracker, rotation_homography
 from agent.tracks3d import Sighting2D, Tracker3D
 from agent.vocabulary import Role, role_of, semantic_class_of
 from urbansg.sources.base import Frame
-from urbansg.core.geometry import inverse
+from urbansg.core.geometry import inverse, transform_points
 
 
 @dataclass(frozen=True)
@@ -164,8 +164,8 @@ class AgentPipeline:
         """The 2-D tracks of all cameras bound to 3-D tracks (agent.tracks3d), sent under one camera id."""
         if self.tracker3d is None or not dynamic:
             return tuple(dynamic)
-        sightings = [Sighting2D(o.camera_id, int(o.track_id), o.kind or o.label,
-                                T_odom_lidar[:3, :3] @ np.asarray(o.center, float) + T_odom_lidar[:3, 3]) for o in dynamic]
+        centres_odom = transform_points(T_odom_lidar, np.array([o.center for o in dynamic]))
+        sightings = [Sighting2D(o.camera_id, int(o.track_id), o.kind or o.label, c) for o, c in zip(dynamic, centres_odom)]
         ids = self.tracker3d.update(stamp, sightings)
         camera = self.config.tracks3d.camera_id
         return tuple(replace(o, track_id=t, camera_id=camera) for o, t in zip(dynamic, ids) if t is not None)

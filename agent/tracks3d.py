@@ -1,17 +1,16 @@
 """One 3-D track per object across the agent's cameras and across 2-D identity switches.
 
 The 2-D tracker (``agent.tracking``) runs per camera, so a parked car that the vehicle drives past is three tracks
-(front, side, rear camera), and a 2-D identity switch starts yet another (measured on the default showcase: 417
-parked tracks of 210 places, 124 extra from other cameras and 83 from other identities of one camera). Here every
-2-D track is bound to a 3-D track in the odometry frame:
+(front, side, rear camera), and a 2-D identity switch starts yet another (docs/RESULTS.md, "One track per object
+across cameras"). Here every 2-D track is bound to a 3-D track in the odometry frame:
 - a 2-D track already bound keeps its 3-D track while that is alive and the new position lies within ``rebind_m``
   + ``max_speed_mps`` x the time since its last update of its prediction (else the 2-D track jumped to another object:
   it is bound anew; a far, sparsely seen mover may be unseen for half a second), whatever its label says in
   this frame (the detector's label of one box flickers between confusable classes; the server votes a track's label);
-- an unbound 2-D track joins the nearest live 3-D track of its class (the most frequent of its sightings) whose predicted position is within ``gate_m``
-  (constant velocity: the least-squares slope of its positions over the last ``velocity_window_s``, zero over less
-  than half of it), one 2-D track per camera and 3-D track per frame (two boxes in one
-  image are two objects); pairs are taken nearest first, ties by track id;
+- an unbound 2-D track joins the nearest live 3-D track of its class (the most frequent of its sightings) whose
+  predicted position is within ``gate_m`` (constant velocity: the least-squares slope of its positions over the last
+  ``velocity_window_s``, zero over less than half of it), one 2-D track per camera and 3-D track per frame (two boxes
+  in one image are two objects); pairs are taken nearest first, ties by track id;
 - else it joins a 3-D track that another camera's view of this frame started within ``gate_m``, or starts one.
 A 3-D track not updated for ``max_age_s`` ends; it is reported from its ``min_hits``-th frame on (its first
 sightings are not sent: a single one is mostly a box whose points landed on something far behind the object).

@@ -282,8 +282,8 @@ def test_a_wall_long_fused_footprint_is_not_confirmed_as_a_tree():
 
 
 def test_a_thin_patch_of_wall_labelled_tree_is_not_confirmed_but_a_partly_seen_crown_is():
-    """``min_footprint_m``: a crown's footprint is never 0.1 m deep; the points of a wall patch are (simulated
-    Oxford: the thinnest real tree 1.04 m, the false one 0.12 m)."""
+    """``min_footprint_m``: a crown's footprint is never 0.1 m deep; the points of a wall patch are (docs/RESULTS.md,
+    "Negative evidence")."""
     for depth, believed in ((0.1, False), (0.5, True)):
         state = FusionState()
         state.add_observations([StaticObservation(k, "tree", box(10, 0, 2, (depth, 3.0, 4.0)), ("a", k), 0.9)
